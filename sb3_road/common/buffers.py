@@ -1,0 +1,319 @@
+"""The mixed replay buffer: an offline dataset held once, SB3's online ring buffer, and batches that mix both."""
+
+import contextlib
+import os
+import warnings
+from collections.abc import Iterator
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.vec_env import VecNormalize
+
+from sb3_road.common.datasets import MissingDataset, OfflineDataset
+from sb3_road.common.returns import discounted_returns_to_go, episode_returns_to_go
+
+BUFFER_MODES = ("mixed", "buffer")
+
+
+class MixedReplayBufferSamples(NamedTuple):
+    """
+    SB3's ``ReplayBufferSamples`` with two more fields.
+
+    ``mc_returns`` is each transition's Monte-Carlo return-to-go (``-inf`` for an online transition
+    whose episode has not ended yet, so that no lower bound applies to it), and ``is_offline`` says
+    which rows came from the offline dataset.
+    """
+
+    observations: th.Tensor
+    actions: th.Tensor
+    next_observations: th.Tensor
+    dones: th.Tensor
+    rewards: th.Tensor
+    discounts: th.Tensor | None = None
+    mc_returns: th.Tensor | None = None
+    is_offline: th.Tensor | None = None
+
+
+class MixedReplayBuffer(ReplayBuffer):
+    """
+    A replay buffer that serves batches mixing an offline dataset with online experience.
+
+    In ``mode="mixed"``, each batch of size ``B`` holds exactly ``round(offline_fraction * B)``
+    offline transitions and the rest online ones (all offline while the online part is empty).
+    ``offline_fraction`` may be changed at any time, e.g. by a mixing strategy's callback.
+    In ``mode="buffer"`` (the "Buffer" baseline), sampling is uniform over the union of the
+    offline data and the online data, as if the online buffer had been filled with the dataset;
+    the offline data is never evicted.
+
+    The offline part is read once and held in memory as tensors (on CPU they share memory with the
+    dataset's arrays); the online part is SB3's ring buffer. Observations and rewards are stored
+    raw and normalised at sample time when a ``VecNormalize`` is given, as SB3 does. Offline actions
+    are rescaled to [-1, 1] like the actions SB3 stores. Rewards of both parts are transformed
+    identically at sample time: ``reward_scale * r + reward_bias``.
+
+    Monte-Carlo returns-to-go (for Cal-QL) are computed for the offline data once, and for each
+    online episode when it ends. Until then, its transitions carry ``mc_returns = -inf``.
+
+    :param buffer_size: capacity of the online part
+    :param observation_space: observation space (a flat Box)
+    :param action_space: action space (a Box)
+    :param device: PyTorch device
+    :param n_envs: number of parallel environments
+    :param optimize_memory_usage: not supported (must be False)
+    :param handle_timeout_termination: treat time-limit truncations as non-terminal, as SB3 does
+    :param dataset: the offline data: an :class:`OfflineDataset`, a Minari id, or a path (.npz or Minari folder)
+    :param offline_fraction: share of each batch drawn from the offline data, in [0, 1]
+    :param mode: ``"mixed"`` or ``"buffer"``
+    :param gamma: discount of the Monte-Carlo returns
+    :param reward_scale: multiplies every reward (offline and online)
+    :param reward_bias: added to every scaled reward (offline and online)
+    :param failure_reward: raw reward of a failed step of a sparse task, for the all-failure rule of the
+        returns (see :func:`~sb3_road.common.returns.discounted_returns_to_go`); ``"auto"`` uses 0.0 when
+        every dataset reward is 0 or 1 and disables the rule otherwise; None disables it
+    :param timeout_bootstrap: bootstrap the return of a time-limited episode with its last reward
+    """
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+        dataset: "OfflineDataset | str | os.PathLike | MissingDataset | None" = None,
+        offline_fraction: float = 0.5,
+        mode: str = "mixed",
+        gamma: float = 0.99,
+        reward_scale: float = 1.0,
+        reward_bias: float = 0.0,
+        failure_reward: float | str | None = "auto",
+        timeout_bootstrap: bool = False,
+    ):
+        if optimize_memory_usage:
+            raise ValueError("MixedReplayBuffer does not support optimize_memory_usage=True; leave it False.")
+        if not isinstance(observation_space, spaces.Box) or not isinstance(action_space, spaces.Box):
+            raise ValueError(
+                "MixedReplayBuffer needs Box observation and action spaces, got "
+                f"{type(observation_space).__name__} and {type(action_space).__name__}. "
+                "Wrap Dict observations with gymnasium.wrappers.FlattenObservation."
+            )
+        if mode not in BUFFER_MODES:
+            raise ValueError(f"Unknown MixedReplayBuffer mode '{mode}': use one of {BUFFER_MODES}.")
+        if dataset is None:
+            raise ValueError(
+                "MixedReplayBuffer needs an offline dataset: replay_buffer_kwargs=dict(dataset=<Minari id | path | "
+                "OfflineDataset>)."
+            )
+        if not 0.0 < gamma <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], got {gamma}.")
+        super().__init__(
+            buffer_size,
+            observation_space,
+            action_space,
+            device=device,
+            n_envs=n_envs,
+            optimize_memory_usage=False,
+            handle_timeout_termination=handle_timeout_termination,
+        )
+        self.mode = mode
+        self.offline_fraction = offline_fraction
+        self.gamma = float(gamma)
+        self.reward_scale = float(reward_scale)
+        self.reward_bias = float(reward_bias)
+        self.timeout_bootstrap = bool(timeout_bootstrap)
+        self._failure_reward_setting = failure_reward
+        self._offline_only = False
+        # online returns-to-go, filled when an episode ends
+        self.mc_returns = np.full((self.buffer_size, self.n_envs), -np.inf, dtype=np.float32)
+        self._episode_lengths = np.zeros(self.n_envs, dtype=np.int64)
+        self._set_dataset(dataset)
+
+    # ------------------------------------------------------------------ offline part
+    def _set_dataset(self, dataset: "OfflineDataset | str | os.PathLike | MissingDataset") -> None:
+        if isinstance(dataset, MissingDataset):
+            warnings.warn(
+                f"The offline dataset of this model was not saved with it ({dataset.description}): the buffer has no "
+                "offline data. Pass it again with load(..., custom_objects={'replay_buffer_kwargs': {...}}) or "
+                "model.replay_buffer.set_dataset(dataset) before training with offline data."
+            )
+            self.dataset: OfflineDataset | MissingDataset = dataset
+            self.failure_reward = None
+            self._offline: dict[str, th.Tensor] = {}
+            return
+        self.set_dataset(OfflineDataset.load(dataset))
+
+    def set_dataset(self, dataset: OfflineDataset) -> None:
+        """
+        Use ``dataset`` as the offline part (checked against the buffer's spaces).
+
+        :param dataset: the offline data
+        """
+        assert isinstance(self.observation_space, spaces.Box) and isinstance(self.action_space, spaces.Box)
+        dataset.check_spaces(self.observation_space, self.action_space)
+        self.dataset = dataset
+        setting = self._failure_reward_setting
+        if setting == "auto":
+            setting = 0.0 if np.isin(dataset.rewards, (0.0, 1.0)).all() else None
+        self.failure_reward = None if setting is None else float(setting) * self.reward_scale + self.reward_bias
+        scaled_rewards = dataset.rewards * self.reward_scale + self.reward_bias
+        mc_returns = episode_returns_to_go(
+            scaled_rewards, dataset.episode_ends, dataset.terminals, self.gamma, self.failure_reward, self.timeout_bootstrap
+        )
+        low, high = self.action_space.low, self.action_space.high
+        actions = dataset.actions
+        if not (np.all(low == -1.0) and np.all(high == 1.0)):
+            actions = (2.0 * (actions - low) / (high - low) - 1.0).astype(np.float32)
+        tensors = {
+            "observations": dataset.observations,
+            "actions": actions,
+            "next_observations": dataset.next_observations,
+            "dones": dataset.terminals.astype(np.float32)[:, None],
+            "rewards": dataset.rewards[:, None],
+            "mc_returns": mc_returns[:, None],
+        }
+        # as_tensor shares memory with the arrays on CPU: the offline data is held once
+        self._offline = {key: th.as_tensor(value, device=self.device) for key, value in tensors.items()}
+
+    @property
+    def offline_size(self) -> int:
+        """Number of offline transitions."""
+        return len(self._offline["observations"]) if self._offline else 0
+
+    @property
+    def offline_fraction(self) -> float:
+        """Share of each batch drawn from the offline data (mode "mixed")."""
+        return self._offline_fraction
+
+    @offline_fraction.setter
+    def offline_fraction(self, value: float) -> None:
+        value = float(value)
+        if not 0.0 <= value <= 1.0:
+            raise ValueError(f"offline_fraction must be in [0, 1], got {value}.")
+        self._offline_fraction = value
+
+    @contextlib.contextmanager
+    def offline_only(self) -> Iterator[None]:
+        """Within this context, every batch is drawn from the offline data alone (offline pre-training)."""
+        previous, self._offline_only = self._offline_only, True
+        try:
+            yield
+        finally:
+            self._offline_only = previous
+
+    # ------------------------------------------------------------------ online part
+    def add(
+        self,
+        obs: np.ndarray,
+        next_obs: np.ndarray,
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        pos = self.pos
+        self.mc_returns[pos] = -np.inf
+        super().add(obs, next_obs, action, reward, done, infos)
+        self._episode_lengths += 1
+        done = np.asarray(done, dtype=bool).reshape(-1)
+        for env_idx in np.flatnonzero(done):
+            self._close_episode(int(env_idx), pos)
+
+    def _close_episode(self, env_idx: int, last_pos: int) -> None:
+        length = int(min(self._episode_lengths[env_idx], self.buffer_size))
+        indices = (last_pos - length + 1 + np.arange(length)) % self.buffer_size
+        rewards = self.rewards[indices, env_idx] * self.reward_scale + self.reward_bias
+        terminated = not bool(self.timeouts[last_pos, env_idx])
+        self.mc_returns[indices, env_idx] = discounted_returns_to_go(
+            rewards, terminated, self.gamma, self.failure_reward, self.timeout_bootstrap
+        )
+        self._episode_lengths[env_idx] = 0
+
+    def reset(self) -> None:
+        super().reset()
+        if hasattr(self, "mc_returns"):
+            self.mc_returns.fill(-np.inf)
+            self._episode_lengths.fill(0)
+
+    # ------------------------------------------------------------------ sampling
+    def _batch_split(self, batch_size: int) -> tuple[int, np.ndarray | None]:
+        """How many offline rows, and the online indices, of the next batch."""
+        online_size = self.buffer_size if self.full else self.pos
+        if self._offline_only or online_size == 0:
+            return batch_size, None
+        if self.mode == "buffer":
+            draws = np.random.randint(0, self.offline_size + online_size, size=batch_size)
+            online = draws[draws >= self.offline_size] - self.offline_size
+            return batch_size - len(online), online
+        n_offline = round(self._offline_fraction * batch_size)
+        return n_offline, np.random.randint(0, online_size, size=batch_size - n_offline)
+
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> MixedReplayBufferSamples:  # type: ignore[override]
+        """
+        Sample a mixed batch.
+
+        :param batch_size: number of transitions
+        :param env: a ``VecNormalize`` to normalise observations and rewards with, or None
+        :return: the batch, offline rows first
+        """
+        n_offline, online_inds = self._batch_split(batch_size)
+        parts = []
+        if n_offline > 0:
+            if not self._offline:
+                raise ValueError(
+                    "The buffer has no offline data (its dataset was not saved with the model) but the batch needs "
+                    f"{n_offline} offline rows: call model.replay_buffer.set_dataset(dataset) or set offline_fraction=0."
+                )
+            parts.append(self._offline_samples(n_offline, env))
+        if online_inds is not None and len(online_inds) > 0:
+            parts.append(self._online_samples(online_inds, env))
+        if len(parts) == 1:
+            fields = list(parts[0])
+        else:
+            fields = [th.cat(columns, dim=0) for columns in zip(*parts)]
+        observations, actions, next_observations, dones, rewards, mc_returns = fields
+        rewards = rewards * self.reward_scale + self.reward_bias
+        is_offline = th.zeros((batch_size, 1), dtype=th.bool, device=self.device)
+        is_offline[:n_offline] = True
+        return MixedReplayBufferSamples(
+            observations, actions, next_observations, dones, rewards, None, mc_returns, is_offline
+        )
+
+    def _offline_samples(self, n: int, env: VecNormalize | None) -> tuple[th.Tensor, ...]:
+        inds = th.randint(0, self.offline_size, (n,), device=self.device)
+        data = self._offline
+        observations = data["observations"][inds]
+        next_observations = data["next_observations"][inds]
+        rewards = data["rewards"][inds]
+        if env is not None:
+            observations = self.to_torch(self._normalize_obs(observations.cpu().numpy(), env))
+            next_observations = self.to_torch(self._normalize_obs(next_observations.cpu().numpy(), env))
+            rewards = self.to_torch(self._normalize_reward(rewards.cpu().numpy(), env))
+        return observations, data["actions"][inds], next_observations, data["dones"][inds], rewards, data["mc_returns"][inds]
+
+    def _online_samples(self, batch_inds: np.ndarray, env: VecNormalize | None) -> tuple[th.Tensor, ...]:
+        env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+        data = (
+            self._normalize_obs(self.observations[batch_inds, env_indices, :], env),
+            self.actions[batch_inds, env_indices, :],
+            self._normalize_obs(self.next_observations[batch_inds, env_indices, :], env),
+            (self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])).reshape(-1, 1),
+            self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env),
+            self.mc_returns[batch_inds, env_indices].reshape(-1, 1),
+        )
+        return tuple(self.to_torch(array) for array in data)
+
+    # ------------------------------------------------------------------ pickling (save_replay_buffer)
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        # the dataset pickles as a reference to its source; the tensors are rebuilt from it
+        state.pop("_offline", None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._set_dataset(self.dataset)

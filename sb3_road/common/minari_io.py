@@ -1,0 +1,115 @@
+"""Reading Minari datasets from the local store into flat arrays (minari is imported here only)."""
+
+import os
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from gymnasium import spaces
+
+if TYPE_CHECKING:
+    from sb3_road.common.datasets import OfflineDataset
+
+
+def flatten_batch(space: spaces.Space, values: Any) -> np.ndarray:
+    """
+    Flatten a batch of observations of ``space`` the way ``gymnasium.spaces.flatten`` flattens one.
+
+    :param space: the (possibly nested Dict) observation space
+    :param values: an array of shape (T, ...) for a Box, a dict of such batches for a Dict
+    :return: float32 array of shape (T, flatdim)
+    """
+    if isinstance(space, spaces.Dict):
+        parts = [flatten_batch(subspace, values[key]) for key, subspace in space.spaces.items()]
+        return np.concatenate(parts, axis=1)
+    if isinstance(space, spaces.Box):
+        values = np.asarray(values)
+        return values.reshape(len(values), -1).astype(np.float32)
+    if isinstance(space, spaces.Discrete):
+        values = np.asarray(values).reshape(-1).astype(np.int64) - int(space.start)
+        out = np.zeros((len(values), int(space.n)), dtype=np.float32)
+        out[np.arange(len(values)), values] = 1.0
+        return out
+    raise ValueError(f"Cannot flatten observations of space {space}: only Box, Discrete and Dict spaces are supported.")
+
+
+def _data_folder(path: str) -> str | None:
+    """The Minari data folder (the one holding metadata.json) at or below ``path``."""
+    for candidate in (path, os.path.join(path, "data")):
+        if os.path.isfile(os.path.join(candidate, "metadata.json")):
+            return candidate
+    return None
+
+
+def _open(dataset_id_or_path: str):
+    import minari
+    from minari.dataset.minari_dataset import MinariDataset
+    from minari.storage.datasets_root_dir import get_dataset_path
+
+    if os.path.isdir(dataset_id_or_path):
+        folder = _data_folder(dataset_id_or_path)
+        if folder is None:
+            raise ValueError(
+                f"'{dataset_id_or_path}' is a folder but not a Minari dataset (no metadata.json in it or in its 'data/')."
+            )
+        return MinariDataset(folder)
+    folder = _data_folder(str(get_dataset_path(dataset_id_or_path)))
+    if folder is None:
+        root = os.environ.get("MINARI_DATASETS_PATH", os.path.join("~", ".minari", "datasets"))
+        local = sorted(minari.list_local_datasets())
+        raise ValueError(
+            f"The Minari dataset '{dataset_id_or_path}' is not in the local store ({root}). "
+            f"Local datasets: {local if local else 'none'}. sb3_road never downloads: fetch it on a machine with "
+            f"internet (`minari download {dataset_id_or_path}`) and copy it into the store, point "
+            "MINARI_DATASETS_PATH at a store that has it, or generate one here with `sb3-road collect`."
+        )
+    return MinariDataset(folder)
+
+
+def load_minari_dataset(cls: "type[OfflineDataset]", dataset_id_or_path: str | os.PathLike) -> "OfflineDataset":
+    """
+    Read every episode of a Minari dataset into an :class:`~sb3_road.common.datasets.OfflineDataset`.
+
+    :param cls: the dataset class to build
+    :param dataset_id_or_path: a Minari id or a dataset folder
+    :return: the dataset
+    """
+    source = os.fspath(dataset_id_or_path)
+    try:
+        dataset = _open(source)
+    except ValueError:
+        raise
+    except Exception as error:
+        raise ValueError(f"Could not read the Minari dataset '{source}' ({type(error).__name__}: {error}).") from error
+    observation_space = dataset.observation_space
+    columns: dict[str, list[np.ndarray]] = {name: [] for name in ("obs", "next_obs", "actions", "rewards", "term", "trunc")}
+    try:
+        for episode in dataset.iterate_episodes():
+            observations = flatten_batch(observation_space, episode.observations)
+            length = len(episode.rewards)
+            columns["obs"].append(observations[:length])
+            columns["next_obs"].append(observations[1 : length + 1])
+            columns["actions"].append(np.asarray(episode.actions, dtype=np.float32).reshape(length, -1))
+            columns["rewards"].append(np.asarray(episode.rewards, dtype=np.float32).reshape(-1))
+            terminations = np.asarray(episode.terminations, dtype=bool).reshape(-1)
+            truncations = np.asarray(episode.truncations, dtype=bool).reshape(-1).copy()
+            # the end of a recorded episode closes it even when the file says neither
+            if not terminations[-1]:
+                truncations[-1] = True
+            columns["term"].append(terminations)
+            columns["trunc"].append(truncations)
+    except Exception as error:
+        raise ValueError(f"The Minari dataset '{source}' is corrupt or unreadable ({type(error).__name__}: {error}).") from error
+    if not columns["obs"]:
+        raise ValueError(f"The Minari dataset '{source}' is empty (0 episodes).")
+    metadata = dataset.storage.metadata
+    return cls(
+        observations=np.concatenate(columns["obs"]),
+        actions=np.concatenate(columns["actions"]),
+        rewards=np.concatenate(columns["rewards"]),
+        next_observations=np.concatenate(columns["next_obs"]),
+        terminals=np.concatenate(columns["term"]),
+        timeouts=np.concatenate(columns["trunc"]) & ~np.concatenate(columns["term"]),
+        ref_min_score=metadata.get("ref_min_score"),
+        ref_max_score=metadata.get("ref_max_score"),
+        source=source,
+    )

@@ -1,0 +1,313 @@
+"""Policies of CQL and Cal-QL: SAC's actor with sampling helpers, and both critics as one batched ensemble."""
+
+import math
+from typing import Any
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BaseModel
+from stable_baselines3.common.preprocessing import get_action_dim
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from stable_baselines3.sac.policies import Actor, SACPolicy
+from torch import nn
+
+LOG_2 = math.log(2.0)
+
+
+def tanh_log_abs_det_jacobian(pre_tanh: th.Tensor) -> th.Tensor:
+    """
+    ``log(1 - tanh(x)^2)`` computed stably as ``2 * (log 2 - x - softplus(-2x))``.
+
+    :param pre_tanh: the Gaussian sample before squashing
+    :return: the log-determinant term, elementwise
+    """
+    return 2.0 * (LOG_2 - pre_tanh - nn.functional.softplus(-2.0 * pre_tanh))
+
+
+class CQLActor(Actor):
+    """
+    SAC's squashed-Gaussian actor, with configurable log-std bounds and batched sampling of
+    several actions per state (the sampled actions of the CQL regulariser).
+
+    :param log_std_bounds: the log standard deviation is clamped to this range
+    :param orthogonal_init: orthogonal initialisation (gain sqrt(2) for hidden layers, 1e-2 for the heads)
+    """
+
+    def __init__(
+        self,
+        *args,
+        log_std_bounds: tuple[float, float] = (-20.0, 2.0),
+        orthogonal_init: bool = False,
+        **kwargs,
+    ):
+        super().__init__(*args, **kwargs)
+        if self.use_sde:
+            raise ValueError("CQL and Cal-QL do not support use_sde=True; leave it False.")
+        low, high = log_std_bounds
+        if not low < high:
+            raise ValueError(f"log_std_bounds must be (low, high) with low < high, got {log_std_bounds}.")
+        self.log_std_bounds = (float(low), float(high))
+        self.orthogonal_init = orthogonal_init
+        if orthogonal_init:
+            for module in self.latent_pi:
+                if isinstance(module, nn.Linear):
+                    nn.init.orthogonal_(module.weight, gain=math.sqrt(2.0))
+                    nn.init.zeros_(module.bias)
+            for head in (self.mu, self.log_std):
+                nn.init.orthogonal_(head.weight, gain=1e-2)
+                nn.init.zeros_(head.bias)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(log_std_bounds=self.log_std_bounds, orthogonal_init=self.orthogonal_init)
+        return data
+
+    def get_action_dist_params(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor, dict[str, th.Tensor]]:
+        features = self.extract_features(obs, self.features_extractor)
+        latent_pi = self.latent_pi(features)
+        log_std = th.clamp(self.log_std(latent_pi), *self.log_std_bounds)  # type: ignore[operator]
+        return self.mu(latent_pi), log_std, {}
+
+    @staticmethod
+    def sample_from_params(
+        mean: th.Tensor, log_std: th.Tensor, n_actions: int | None = None, out: th.Tensor | None = None
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """
+        Reparameterised squashed-Gaussian samples and their log-probabilities.
+
+        :param mean: Gaussian means, shape (B, A)
+        :param log_std: Gaussian log standard deviations, shape (B, A)
+        :param n_actions: draw this many actions per state (shape (B, n, A)); None for one (shape (B, A))
+        :param out: optional tensor of the actions' shape to write the actions into
+        :return: actions in [-1, 1] and their log-probabilities (shape (B,) or (B, n))
+        """
+        if n_actions is not None:
+            mean, log_std = mean.unsqueeze(1), log_std.unsqueeze(1)
+            noise = th.randn((mean.shape[0], n_actions, mean.shape[-1]), device=mean.device, dtype=mean.dtype)
+        else:
+            noise = th.randn_like(mean)
+        pre_tanh = mean + log_std.exp() * noise
+        actions = th.tanh(pre_tanh, out=out) if out is not None else th.tanh(pre_tanh)
+        gaussian_log_prob = -0.5 * noise.square() - log_std - 0.5 * math.log(2.0 * math.pi)
+        log_prob = (gaussian_log_prob - tanh_log_abs_det_jacobian(pre_tanh)).sum(dim=-1)
+        return actions, log_prob
+
+
+class EnsembleCritic(BaseModel):
+    """
+    ``n_critics`` Q-networks evaluated as one batched network.
+
+    The weights of all critics are stacked, so each layer is one batched matmul. The first layer is
+    split into a state part and an action part: when several actions are scored at the same state
+    (CQL's sampled actions), the state part is computed once per state and broadcast, instead of
+    repeating the state for every action. The output layer runs in fp32 even when the hidden
+    layers run in bf16, to keep the precision of large Q-values.
+
+    :param observation_space: observation space
+    :param action_space: action space
+    :param net_arch: hidden layer sizes
+    :param features_extractor: network to extract features
+    :param features_dim: number of features
+    :param activation_fn: activation function
+    :param normalize_images: whether to divide images by 255
+    :param n_critics: number of critics
+    :param share_features_extractor: whether the features extractor is shared with the actor
+    :param orthogonal_init: orthogonal initialisation (gain sqrt(2) for hidden layers, 1e-2 for the output)
+    """
+
+    features_extractor: BaseFeaturesExtractor
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        net_arch: list[int],
+        features_extractor: BaseFeaturesExtractor,
+        features_dim: int,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        normalize_images: bool = True,
+        n_critics: int = 2,
+        share_features_extractor: bool = False,
+        orthogonal_init: bool = False,
+    ):
+        super().__init__(observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images)
+        if len(net_arch) == 0:
+            raise ValueError("EnsembleCritic needs at least one hidden layer in net_arch['qf'].")
+        action_dim = get_action_dim(self.action_space)
+        self.share_features_extractor = share_features_extractor
+        self.n_critics = n_critics
+        self.net_arch = list(net_arch)
+        self.activation = activation_fn()
+        self.orthogonal_init = orthogonal_init
+        self.use_bf16 = False
+        sizes = [*net_arch, 1]
+        self.obs_weight = nn.Parameter(th.empty(n_critics, features_dim, sizes[0]))
+        self.action_weight = nn.Parameter(th.empty(n_critics, action_dim, sizes[0]))
+        self.input_bias = nn.Parameter(th.empty(n_critics, 1, sizes[0]))
+        self.weights = nn.ParameterList(nn.Parameter(th.empty(n_critics, i, o)) for i, o in zip(sizes[:-1], sizes[1:]))
+        self.biases = nn.ParameterList(nn.Parameter(th.empty(n_critics, 1, o)) for o in sizes[1:])
+        self._init_weights(features_dim + action_dim)
+
+    def _init_weights(self, input_dim: int) -> None:
+        with th.no_grad():
+            if self.orthogonal_init:
+                for member in range(self.n_critics):
+                    first = th.empty(self.obs_weight.shape[2], input_dim)
+                    nn.init.orthogonal_(first, gain=math.sqrt(2.0))
+                    self.obs_weight[member].copy_(first[:, : self.obs_weight.shape[1]].T)
+                    self.action_weight[member].copy_(first[:, self.obs_weight.shape[1] :].T)
+                    for index, weight in enumerate(self.weights):
+                        gain = 1e-2 if index == len(self.weights) - 1 else math.sqrt(2.0)
+                        block = th.empty(weight.shape[2], weight.shape[1])
+                        nn.init.orthogonal_(block, gain=gain)
+                        weight[member].copy_(block.T)
+                for bias in [self.input_bias, *self.biases]:
+                    bias.zero_()
+            else:
+                # the distribution of nn.Linear's default initialisation, per member and layer
+                bound = 1.0 / math.sqrt(input_dim)
+                for tensor in (self.obs_weight, self.action_weight, self.input_bias):
+                    tensor.uniform_(-bound, bound)
+                for weight, bias in zip(self.weights, self.biases):
+                    bound = 1.0 / math.sqrt(weight.shape[1])
+                    weight.uniform_(-bound, bound)
+                    bias.uniform_(-bound, bound)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            net_arch=self.net_arch,
+            n_critics=self.n_critics,
+            share_features_extractor=self.share_features_extractor,
+            orthogonal_init=self.orthogonal_init,
+        )
+        return data
+
+    def q_values(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
+        """
+        Q-values of every critic.
+
+        :param obs: observations, batch of B
+        :param actions: actions, shape (B, A), or (B, K, A) for K actions per state
+        :return: fp32 Q-values of shape (n_critics, B) or (n_critics, B, K)
+        """
+        with th.set_grad_enabled(th.is_grad_enabled() and not self.share_features_extractor):
+            features = self.extract_features(obs, self.features_extractor)
+        batch = features.shape[0]
+        with th.autocast(device_type=features.device.type, dtype=th.bfloat16, enabled=self.use_bf16):
+            state_part = th.baddbmm(self.input_bias, features.unsqueeze(0).expand(self.n_critics, -1, -1), self.obs_weight)
+            if actions.dim() == 2:
+                hidden = self.activation(state_part + th.matmul(actions, self.action_weight))
+            else:
+                n_actions = actions.shape[1]
+                action_part = th.matmul(actions.reshape(batch * n_actions, -1), self.action_weight)
+                hidden = self.activation(state_part.unsqueeze(2) + action_part.view(self.n_critics, batch, n_actions, -1))
+                hidden = hidden.view(self.n_critics, batch * n_actions, -1)
+            for weight, bias in zip(self.weights[:-1], self.biases[:-1]):
+                hidden = self.activation(th.baddbmm(bias, hidden, weight))
+        q_values = th.baddbmm(self.biases[-1], hidden.float(), self.weights[-1]).squeeze(-1)
+        return q_values.view(self.n_critics, batch, *actions.shape[1:-1])
+
+    def forward(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, ...]:
+        """
+        SB3's critic interface: one (B, 1) tensor per critic.
+
+        :param obs: observations
+        :param actions: actions, shape (B, A)
+        :return: a tuple of Q-values
+        """
+        return tuple(self.q_values(obs, actions).unsqueeze(-1).unbind(0))
+
+    def q1_forward(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
+        return self.q_values(obs, actions)[0].unsqueeze(-1)
+
+
+class CQLPolicy(SACPolicy):
+    """
+    Policy of CQL and Cal-QL: SAC's policy with :class:`CQLActor` and :class:`EnsembleCritic`.
+
+    The defaults follow the paper's Table 1: policy 256-256, Q-function 256-256-256-256.
+
+    :param observation_space: observation space
+    :param action_space: action space
+    :param lr_schedule: learning rate schedule (the algorithm sets the actor's and critic's own rates)
+    :param net_arch: network sizes, a list for both or ``dict(pi=[...], qf=[...])``
+    :param activation_fn: activation function
+    :param features_extractor_class: features extractor
+    :param features_extractor_kwargs: its keyword arguments
+    :param normalize_images: whether to divide images by 255
+    :param optimizer_class: optimizer class
+    :param optimizer_kwargs: optimizer keyword arguments
+    :param n_critics: number of critics
+    :param share_features_extractor: share the features extractor between actor and critic
+    :param orthogonal_init: orthogonal initialisation of actor and critics
+    :param log_std_bounds: clamp range of the actor's log standard deviation
+    :param use_sde: not supported (SB3's algorithms pass it; must be False)
+    """
+
+    actor: CQLActor
+    critic: EnsembleCritic
+    critic_target: EnsembleCritic
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        features_extractor_class: type[BaseFeaturesExtractor] = FlattenExtractor,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        n_critics: int = 2,
+        share_features_extractor: bool = False,
+        orthogonal_init: bool = False,
+        log_std_bounds: tuple[float, float] = (-20.0, 2.0),
+        use_sde: bool = False,
+    ):
+        if use_sde:
+            raise ValueError("CQL and Cal-QL do not support use_sde=True; leave it False.")
+        if net_arch is None:
+            net_arch = dict(pi=[256, 256], qf=[256, 256, 256, 256])
+        self.orthogonal_init = orthogonal_init
+        self.log_std_bounds = tuple(log_std_bounds)
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            net_arch=net_arch,
+            activation_fn=activation_fn,
+            features_extractor_class=features_extractor_class,
+            features_extractor_kwargs=features_extractor_kwargs,
+            normalize_images=normalize_images,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            n_critics=n_critics,
+            share_features_extractor=share_features_extractor,
+        )
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        for key in ("use_sde", "log_std_init", "use_expln", "clip_mean"):
+            data.pop(key, None)
+        data.update(orthogonal_init=self.orthogonal_init, log_std_bounds=self.log_std_bounds)
+        return data
+
+    def make_actor(self, features_extractor: BaseFeaturesExtractor | None = None) -> CQLActor:
+        actor_kwargs = self._update_features_extractor(self.actor_kwargs, features_extractor)
+        return CQLActor(**actor_kwargs, log_std_bounds=self.log_std_bounds, orthogonal_init=self.orthogonal_init).to(
+            self.device
+        )
+
+    def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> EnsembleCritic:  # type: ignore[override]
+        critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
+        return EnsembleCritic(**critic_kwargs, orthogonal_init=self.orthogonal_init).to(self.device)
+
+
+MlpPolicy = CQLPolicy
+
+
+__all__ = ["CQLActor", "CQLPolicy", "EnsembleCritic", "MlpPolicy"]
