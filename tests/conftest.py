@@ -75,3 +75,10 @@ def _local_minari_store(tmp_path_factory, monkeypatch):
     # tests never touch ~/.minari and never download
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path_factory.mktemp("minari")))
     os.environ.pop("MINARI_REMOTE", None)
+
+
+if "PYTEST_XDIST_WORKER" in os.environ:
+    # two pytest workers on two cores: one torch thread each, no oversubscription
+    import torch
+
+    torch.set_num_threads(1)

@@ -7,7 +7,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import configure_logger, get_schedule_fn, polyak_update, update_learning_rate
+from stable_baselines3.common.utils import FloatSchedule, configure_logger, polyak_update, update_learning_rate
 from stable_baselines3.sac import SAC
 
 from sb3_road.common.buffers import MixedReplayBuffer
@@ -191,10 +191,10 @@ class CQL(SAC):
         elif self.reward_scale != 1.0 or self.reward_bias != 0.0:
             raise ValueError("reward_scale and reward_bias need replay_buffer_class=MixedReplayBuffer, which applies them.")
         super()._setup_model()
-        self.actor_lr_schedule = get_schedule_fn(
+        self.actor_lr_schedule = FloatSchedule(
             self.learning_rate if self.actor_learning_rate is None else self.actor_learning_rate
         )
-        self.critic_lr_schedule = get_schedule_fn(
+        self.critic_lr_schedule = FloatSchedule(
             self.learning_rate if self.critic_learning_rate is None else self.critic_learning_rate
         )
         if self.cql_lagrange:

@@ -1,0 +1,194 @@
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+from sb3_road import MixedReplayBuffer, OfflineDataset
+from tests.conftest import PointEnv, make_point_dataset
+
+OBS = spaces.Box(-np.inf, np.inf, (2,), np.float32)
+ACT = spaces.Box(-1, 1, (2,), np.float32)
+
+
+def _buffer(dataset, **kwargs):
+    return MixedReplayBuffer(1000, OBS, ACT, device="cpu", dataset=dataset, **kwargs)
+
+
+def _fill(buffer, n, n_envs=1, reward=-7.0, done_every=None):
+    for step in range(n):
+        done = np.array([done_every is not None and (step + 1) % done_every == 0] * n_envs)
+        buffer.add(
+            np.full((n_envs, 2), 100.0, np.float32),
+            np.full((n_envs, 2), 101.0, np.float32),
+            np.zeros((n_envs, 2), np.float32),
+            np.full(n_envs, reward, np.float32),
+            done,
+            [{} for _ in range(n_envs)],
+        )
+
+
+def test_all_offline_until_online_data(point_dataset):
+    buffer = _buffer(point_dataset, offline_fraction=0.1)
+    batch = buffer.sample(64)
+    assert batch.is_offline.all() and batch.observations.shape == (64, 2)
+    assert batch.is_offline.dtype == th.bool and batch.mc_returns.shape == (64, 1)
+
+
+@pytest.mark.parametrize("fraction,batch_size", [(0.0, 64), (0.25, 64), (0.5, 256), (0.3, 10), (1.0, 32), (0.55, 7)])
+def test_batch_composition_follows_offline_fraction(point_dataset, fraction, batch_size):
+    buffer = _buffer(point_dataset, offline_fraction=fraction)
+    _fill(buffer, 50)
+    for _ in range(3):
+        batch = buffer.sample(batch_size)
+        n_offline = round(fraction * batch_size)
+        assert int(batch.is_offline.sum()) == n_offline
+        # online rows are the ones filled with 100.0
+        online_rows = batch.observations[~batch.is_offline.squeeze(1)]
+        assert len(online_rows) == batch_size - n_offline and (online_rows == 100.0).all()
+        assert not (batch.observations[batch.is_offline.squeeze(1)] == 100.0).any()
+
+
+def test_offline_fraction_can_change_at_any_time_and_is_checked(point_dataset):
+    buffer = _buffer(point_dataset, offline_fraction=0.5)
+    _fill(buffer, 10)
+    buffer.offline_fraction = 0.2
+    assert int(buffer.sample(100).is_offline.sum()) == 20
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="offline_fraction must be in"):
+            buffer.offline_fraction = bad
+    with pytest.raises(ValueError, match="offline_fraction must be in"):
+        _buffer(point_dataset, offline_fraction=2.0)
+    assert buffer.offline_fraction == 0.2
+
+
+def test_offline_only_context(point_dataset):
+    buffer = _buffer(point_dataset, offline_fraction=0.0)
+    _fill(buffer, 10)
+    with buffer.offline_only():
+        assert buffer.sample(32).is_offline.all()
+    assert not buffer.sample(32).is_offline.any()
+
+
+def test_buffer_mode_samples_uniformly_over_the_union(point_dataset):
+    buffer = _buffer(point_dataset, mode="buffer", offline_fraction=0.0)
+    n_online = len(point_dataset)  # as many online as offline rows: about half of each batch
+    buffer = MixedReplayBuffer(n_online, OBS, ACT, device="cpu", dataset=point_dataset, mode="buffer")
+    _fill(buffer, n_online)
+    np.random.seed(0)
+    th.manual_seed(0)
+    share = np.mean([buffer.sample(256).is_offline.float().mean().item() for _ in range(40)])
+    assert 0.45 < share < 0.55
+    with pytest.raises(ValueError, match="Unknown MixedReplayBuffer mode"):
+        _buffer(point_dataset, mode="balanced")
+
+
+def test_reward_transform_is_identical_for_offline_and_online(point_dataset):
+    buffer = _buffer(point_dataset, offline_fraction=0.5, reward_scale=10.0, reward_bias=-5.0)
+    _fill(buffer, 10, reward=1.0)
+    batch = buffer.sample(200)
+    online = batch.rewards[~batch.is_offline]
+    assert th.allclose(online, th.full_like(online, 5.0))
+    offline = batch.rewards[batch.is_offline]
+    # the point dataset's rewards are 0 or 1
+    assert set(offline.unique().tolist()) <= {-5.0, 5.0}
+
+
+def test_online_mc_returns_are_filled_when_the_episode_ends(point_dataset):
+    buffer = _buffer(point_dataset, gamma=0.5, offline_fraction=0.0)
+    _fill(buffer, 3, reward=2.0, done_every=3)
+    # terminal episode of 3 rewards of 2: G = 2 + 1 + 0.5, 2 + 1, 2
+    np.testing.assert_allclose(buffer.mc_returns[:3, 0], [3.5, 3.0, 2.0])
+    _fill(buffer, 2, reward=2.0)
+    assert np.isneginf(buffer.mc_returns[3:5, 0]).all()
+    # a time-limited end is cut too
+    buffer.add(np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 2)), np.array([2.0]), np.array([True]), [{"TimeLimit.truncated": True}])
+    np.testing.assert_allclose(buffer.mc_returns[3:6, 0], [3.5, 3.0, 2.0])
+    assert buffer.dones[5, 0] == 1 and buffer.timeouts[5, 0] == 1
+
+
+def test_offline_mc_returns_use_scaled_rewards_and_the_sparse_rule():
+    dataset = make_point_dataset()
+    buffer = MixedReplayBuffer(10, OBS, ACT, device="cpu", dataset=dataset, gamma=0.99, reward_scale=10.0, reward_bias=-5.0)
+    returns = buffer._offline["mc_returns"].squeeze(1).numpy()
+    starts, ends = dataset.episode_starts, dataset.episode_ends
+    failed = [i for i in range(dataset.num_episodes) if dataset.rewards[starts[i] : ends[i]].sum() == 0]
+    succeeded = [i for i in range(dataset.num_episodes) if i not in failed]
+    assert failed and succeeded
+    # a failed episode of a binary task: -5 / (1 - 0.99) at every step
+    np.testing.assert_allclose(returns[starts[failed[0]] : ends[failed[0]]], -500.0, rtol=1e-5)
+    # a successful one ends with the scaled success reward at its terminal
+    assert returns[ends[succeeded[0]] - 1] == pytest.approx(5.0)
+
+
+def test_n_envs_and_episode_tracking_per_env(point_dataset):
+    buffer = MixedReplayBuffer(100, OBS, ACT, device="cpu", n_envs=2, dataset=point_dataset, gamma=0.5, offline_fraction=0.0)
+    for step in range(4):
+        done = np.array([step == 1, step == 3])
+        buffer.add(np.zeros((2, 2)), np.zeros((2, 2)), np.zeros((2, 2)), np.array([1.0, 2.0]), done, [{}, {}])
+    np.testing.assert_allclose(buffer.mc_returns[:2, 0], [1.5, 1.0])
+    assert np.isneginf(buffer.mc_returns[2:4, 0]).all()
+    np.testing.assert_allclose(buffer.mc_returns[:4, 1], [3.75, 3.5, 3.0, 2.0])
+    assert buffer.sample(16).observations.shape == (16, 2)
+
+
+def test_actions_are_rescaled_to_unit_box_like_sb3():
+    dataset = make_point_dataset(action_high=2.0)
+    action_space = spaces.Box(-2, 2, (2,), np.float32)
+    buffer = MixedReplayBuffer(10, OBS, action_space, device="cpu", dataset=dataset)
+    np.testing.assert_allclose(buffer._offline["actions"].numpy(), dataset.actions / 2.0, atol=1e-6)
+
+
+def test_vec_normalize_normalizes_offline_and_online_at_sample_time(point_dataset):
+    venv = VecNormalize(DummyVecEnv([PointEnv]), norm_reward=False)
+    venv.obs_rms.mean = np.array([0.5, 0.5])
+    venv.obs_rms.var = np.array([4.0, 4.0])
+    buffer = _buffer(point_dataset, offline_fraction=0.5)
+    _fill(buffer, 5)
+    batch = buffer.sample(20, env=venv)
+    online = batch.observations[~batch.is_offline.squeeze(1)]
+    assert th.allclose(online, th.full_like(online, 10.0))  # (100 - 0.5) / 2, clipped at clip_obs=10)
+    offline = batch.observations[batch.is_offline.squeeze(1)]
+    normalized = (point_dataset.observations - 0.5) / np.sqrt(4.0 + venv.epsilon)
+    distances = np.abs(offline.numpy()[:, None, :] - normalized[None]).max(axis=2).min(axis=1)
+    assert distances.max() < 1e-5
+    # raw data stays raw
+    assert (buffer.observations[:5] == 100.0).all()
+
+
+def test_spaces_mismatch_is_reported_at_construction(point_dataset):
+    with pytest.raises(ValueError, match=r"dataset observations \(2,\).*environment observations \(5,\)"):
+        MixedReplayBuffer(10, spaces.Box(-1, 1, (5,)), ACT, dataset=point_dataset)
+    with pytest.raises(ValueError, match="FlattenObservation"):
+        MixedReplayBuffer(10, spaces.Dict({"a": OBS}), ACT, dataset=point_dataset)
+    with pytest.raises(ValueError, match="needs an offline dataset"):
+        MixedReplayBuffer(10, OBS, ACT)
+
+
+def test_offline_data_is_held_once(point_dataset):
+    buffer = _buffer(point_dataset)
+    # on CPU the tensors share memory with the dataset's arrays
+    assert buffer._offline["observations"].data_ptr() == point_dataset.observations.ctypes.data
+    assert buffer._offline["next_observations"].data_ptr() == point_dataset.next_observations.ctypes.data
+
+
+def test_pickled_buffer_carries_a_reference_not_the_arrays(tmp_path):
+    import pickle
+
+    dataset = make_point_dataset()
+    path = tmp_path / "data.npz"
+    np.savez(
+        path,
+        observations=dataset.observations,
+        actions=dataset.actions,
+        rewards=dataset.rewards,
+        terminals=dataset.terminals,
+        timeouts=dataset.timeouts,
+        next_observations=dataset.next_observations,
+    )
+    buffer = _buffer(OfflineDataset.from_npz(path))
+    _fill(buffer, 5)
+    blob = pickle.dumps(buffer)
+    restored = pickle.loads(blob)
+    assert restored.offline_size == len(dataset) and restored.pos == 5
+    assert len(pickle.dumps(OfflineDataset.from_npz(path))) < 500
