@@ -25,6 +25,122 @@ def tanh_log_abs_det_jacobian(pre_tanh: th.Tensor) -> th.Tensor:
     return 2.0 * (LOG_2 - pre_tanh - nn.functional.softplus(-2.0 * pre_tanh))
 
 
+def _linear_pointwise_op() -> Any | None:
+    """oneDNN's fused linear (``mkldnn::_linear_pointwise``: matmul with bias and ReLU in one kernel), or None."""
+    try:
+        if not th.backends.mkldnn.is_available():
+            return None
+        op = th.ops.mkldnn._linear_pointwise
+        x, weight, bias = th.ones(3, 4), th.ones(2, 4), th.zeros(2)
+        # the op must agree with a plain matmul, for both dtypes the critic uses
+        for dtype in (th.float32, th.bfloat16):
+            out = op(x.to(dtype), weight.to(dtype), bias.to(dtype), "relu", [], "")
+            if not th.equal(out.float(), th.full((3, 2), 4.0)):
+                return None
+            residual = op.binary(x.to(dtype), -out, weight.to(dtype), bias.to(dtype), "add")
+            if not th.equal(residual.float(), th.zeros(3, 2)):
+                return None
+        return op
+    except (AttributeError, RuntimeError, NotImplementedError):
+        return None
+
+
+_LINEAR_POINTWISE: Any | None = None
+_LINEAR_POINTWISE_CHECKED = False
+
+
+def fused_cpu_kernels_available() -> bool:
+    """Whether this PyTorch build has oneDNN's fused linear kernels (checked once, on first use)."""
+    global _LINEAR_POINTWISE, _LINEAR_POINTWISE_CHECKED
+    if not _LINEAR_POINTWISE_CHECKED:
+        _LINEAR_POINTWISE = _linear_pointwise_op()
+        _LINEAR_POINTWISE_CHECKED = True
+    return _LINEAR_POINTWISE is not None
+
+
+class _FusedEnsembleMLP(th.autograd.Function):
+    """
+    The critics' MLP for K actions per state on CPU, forward and backward written out with oneDNN kernels.
+
+    Each hidden layer is one fused matmul + bias + ReLU kernel per critic (autograd's version costs a bias
+    broadcast copy, a separate ReLU and, under autocast, bf16/fp32 copies of the activations). In bf16, the
+    output layer stays exact to about 2^-17 of |Q| without an fp32 copy of the last hidden layer: its weight is
+    split into a bf16 high and low part, and a second pass computes the rounding residual of the first pass
+    inside the kernel's fp32 accumulator (``binary add`` post-op), so Q = q_1 + residual is returned in fp32.
+    Gradients are returned in fp32 for the fp32 master weights. The actions get no gradient.
+    """
+
+    @staticmethod
+    def forward(ctx, state_part, actions, action_weight, out_weight, out_bias, dtype, n_hidden, *params):  # type: ignore[override]
+        op = _LINEAR_POINTWISE
+        weights, biases = params[:n_hidden], params[n_hidden:]
+        n_critics, batch, width = state_part.shape
+        n_actions = actions.shape[1]
+        rows = batch * n_actions
+        flat_actions = actions.reshape(rows, -1).to(dtype)
+        state = state_part.to(dtype)
+        action_weight_c = action_weight.to(dtype)
+        weights_c = [weight.to(dtype) for weight in weights]
+        biases_c = [bias.to(dtype) for bias in biases]
+        if dtype == th.float32:
+            out_parts = out_weight
+        else:
+            high = out_weight.to(dtype)
+            out_parts = th.cat([high, (out_weight - high.float()).to(dtype)], dim=2)  # (E, H, 2): high, low
+        q_values = []
+        saved: list[th.Tensor] = []
+        for member in range(n_critics):
+            hidden = op(flat_actions, action_weight_c[member].T, None, "none", [], "").view(batch, n_actions, width)
+            hidden = hidden.add_(state[member].unsqueeze(1)).relu_().view(rows, width)
+            saved.append(hidden)
+            for weight, bias in zip(weights_c, biases_c):
+                hidden = op(hidden, weight[member].T, bias[member, 0], "relu", [], "")
+                saved.append(hidden)
+            first = op(hidden, out_parts[member].T, None, "none", [], "")
+            if dtype == th.float32:
+                q = first.squeeze(1)
+            else:
+                residual = op.binary(hidden, first.neg(), out_parts[member].T, None, "add")
+                q = (first.float() + residual.float()).sum(dim=1)
+            q_values.append(q + out_bias[member, 0, 0])
+        ctx.dtype = dtype
+        ctx.shape = (n_critics, batch, n_actions, width, n_hidden)
+        ctx.save_for_backward(flat_actions, out_weight, *weights_c, *saved)
+        return th.stack(q_values).view(n_critics, batch, n_actions)
+
+    @staticmethod
+    def backward(ctx, grad_q):  # type: ignore[override]
+        op = _LINEAR_POINTWISE
+        n_critics, batch, n_actions, width, n_hidden = ctx.shape
+        dtype = ctx.dtype
+        flat_actions, out_weight, *rest = ctx.saved_tensors
+        weights_c, saved = rest[:n_hidden], rest[n_hidden:]
+        layers = n_hidden + 1
+        rows = batch * n_actions
+        grad_q = grad_q.reshape(n_critics, rows, 1)
+        out_weight_c = out_weight.to(dtype)
+        grad_state = grad_q.new_empty(n_critics, batch, width)
+        grad_action_weight = grad_q.new_empty(n_critics, flat_actions.shape[1], width)
+        grad_out_weight = th.empty_like(out_weight)
+        grad_weights = [th.empty(weight.shape, dtype=th.float32) for weight in weights_c]
+        grad_biases = [grad_q.new_empty(n_critics, 1, weight.shape[2]) for weight in weights_c]
+        grad_out_bias = grad_q.sum(dim=1, keepdim=True)
+        for member in range(n_critics):
+            hiddens = saved[member * layers : (member + 1) * layers]
+            grad = grad_q[member].to(dtype)
+            grad_out_weight[member] = (hiddens[-1].T @ grad).float()
+            grad_hidden = grad @ out_weight_c[member].T
+            for index in range(n_hidden - 1, -1, -1):
+                grad_pre = th.ops.aten.threshold_backward(grad_hidden, hiddens[index + 1], 0)
+                grad_weights[index][member] = (hiddens[index].T @ grad_pre).float()
+                grad_biases[index][member, 0] = grad_pre.sum(dim=0)  # accumulates in fp32 (an fp32 dtype= would copy first)
+                grad_hidden = op(grad_pre, weights_c[index][member], None, "none", [], "")
+            grad_pre = th.ops.aten.threshold_backward(grad_hidden, hiddens[0], 0)
+            grad_action_weight[member] = (flat_actions.T @ grad_pre).float()
+            grad_state[member] = grad_pre.view(batch, n_actions, width).sum(dim=1)
+        return grad_state, None, grad_action_weight, grad_out_weight, grad_out_bias, None, None, *grad_weights, *grad_biases
+
+
 class CQLActor(Actor):
     """
     SAC's squashed-Gaussian actor, with configurable log-std bounds and batched sampling of
@@ -141,6 +257,8 @@ class EnsembleCritic(BaseModel):
         self.activation = activation_fn()
         self.orthogonal_init = orthogonal_init
         self.use_bf16 = False
+        # oneDNN's fused kernels for the many-action calls on CPU (see _FusedEnsembleMLP); False: plain autograd
+        self.fused_kernels = True
         sizes = [*net_arch, 1]
         self.obs_weight = nn.Parameter(th.empty(n_critics, features_dim, sizes[0]))
         self.action_weight = nn.Parameter(th.empty(n_critics, action_dim, sizes[0]))
@@ -195,6 +313,20 @@ class EnsembleCritic(BaseModel):
         with th.set_grad_enabled(th.is_grad_enabled() and not self.share_features_extractor):
             features = self.extract_features(obs, self.features_extractor)
         batch = features.shape[0]
+        if actions.dim() == 3 and self._can_fuse(features, actions):
+            # the state part in fp32 through autograd (B rows only), the B * K action rows through the fused kernels
+            state_part = th.baddbmm(self.input_bias, features.unsqueeze(0).expand(self.n_critics, -1, -1), self.obs_weight)
+            return _FusedEnsembleMLP.apply(
+                state_part,
+                actions,
+                self.action_weight,
+                self.weights[-1],
+                self.biases[-1],
+                th.bfloat16 if self.use_bf16 else th.float32,
+                len(self.weights) - 1,
+                *self.weights[:-1],
+                *self.biases[:-1],
+            )
         with th.autocast(device_type=features.device.type, dtype=th.bfloat16, enabled=self.use_bf16):
             state_part = th.baddbmm(self.input_bias, features.unsqueeze(0).expand(self.n_critics, -1, -1), self.obs_weight)
             if actions.dim() == 2:
@@ -208,6 +340,18 @@ class EnsembleCritic(BaseModel):
                 hidden = self.activation(th.baddbmm(bias, hidden, weight))
         q_values = th.baddbmm(self.biases[-1], hidden.float(), self.weights[-1]).squeeze(-1)
         return q_values.view(self.n_critics, batch, *actions.shape[1:-1])
+
+    def _can_fuse(self, features: th.Tensor, actions: th.Tensor) -> bool:
+        """Whether :class:`_FusedEnsembleMLP` computes this call: CPU, ReLU, fp32 inputs, no gradient to the actions."""
+        return (
+            self.fused_kernels
+            and features.device.type == "cpu"
+            and features.dtype == th.float32
+            and actions.dtype == th.float32
+            and not actions.requires_grad
+            and type(self.activation) is nn.ReLU
+            and fused_cpu_kernels_available()
+        )
 
     def forward(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, ...]:
         """
