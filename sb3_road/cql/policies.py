@@ -58,87 +58,131 @@ def fused_cpu_kernels_available() -> bool:
     return _LINEAR_POINTWISE is not None
 
 
+def split_bf16(weight: th.Tensor) -> th.Tensor:
+    """
+    An fp32 ``(..., H, 1)`` weight as two bf16 columns ``(..., H, 2)``, high and low part (their sum is the weight to
+    about 2^-17).
+    """
+    high = weight.to(th.bfloat16)
+    return th.cat([high, (weight - high.float()).to(th.bfloat16)], dim=-1)
+
+
+def _output_layer(hidden: th.Tensor, weight_parts: th.Tensor) -> th.Tensor:
+    """
+    ``hidden @ weight`` as fp32 of shape (N,), for a hidden layer of shape (N, H).
+
+    fp32 hidden: ``weight_parts`` is the (H, 1) weight. bf16 hidden: ``weight_parts`` is :func:`split_bf16`'s
+    (H, 2) pair, and the result stays exact to about 2^-17 of |Q| although each kernel writes bf16: a first pass
+    gives the rounded products, a second pass the rounding residual, computed in the kernel's fp32 accumulator
+    (its ``binary add`` post-op subtracts the first result before the final rounding).
+    """
+    op = _LINEAR_POINTWISE
+    first = op(hidden, weight_parts.T, None, "none", [], "")
+    if hidden.dtype == th.float32:
+        return first.squeeze(1)
+    residual = op.binary(hidden, first.neg(), weight_parts.T, None, "add")
+    return (first.float() + residual.float()).sum(dim=1)
+
+
+def _relu_backward_(grad: th.Tensor, output: th.Tensor) -> th.Tensor:
+    """ReLU's backward in place: zero ``grad`` where the ReLU's ``output`` is 0 (no new (B * K, H) tensor)."""
+    return th.ops.aten.threshold_backward.grad_input(grad, output, 0, grad_input=grad)
+
+
 class _FusedEnsembleMLP(th.autograd.Function):
     """
     The critics' MLP for K actions per state on CPU, forward and backward written out with oneDNN kernels.
 
-    Each hidden layer is one fused matmul + bias + ReLU kernel per critic (autograd's version costs a bias
-    broadcast copy, a separate ReLU and, under autocast, bf16/fp32 copies of the activations). In bf16, the
-    output layer stays exact to about 2^-17 of |Q| without an fp32 copy of the last hidden layer: its weight is
-    split into a bf16 high and low part, and a second pass computes the rounding residual of the first pass
-    inside the kernel's fp32 accumulator (``binary add`` post-op), so Q = q_1 + residual is returned in fp32.
-    Gradients are returned in fp32 for the fp32 master weights. The actions get no gradient.
+    Each layer is one fused matmul + bias + ReLU kernel per critic (autograd's version costs a bias broadcast
+    copy, a separate ReLU and, under autocast, bf16/fp32 copies of the activations). The first layer takes
+    ``[state | action]`` rows, built in the compute dtype (a small copy, far cheaper than adding a broadcast
+    state part to the (B * K, H) activations and summing its gradient back). In bf16, the output layer stays
+    exact to about 2^-17 of |Q| without an fp32 copy of the last hidden layer: its weight is split into a bf16
+    high and low part, and a second pass computes the rounding residual of the first inside the kernel's fp32
+    accumulator (``binary add`` post-op); Q = q_1 + residual is returned in fp32. Gradients are returned in
+    fp32, for the fp32 master weights. The actions get no gradient.
     """
 
     @staticmethod
-    def forward(ctx, state_part, actions, action_weight, out_weight, out_bias, dtype, n_hidden, *params):  # type: ignore[override]
+    def forward(ctx, features, actions, obs_weight, action_weight, input_bias, out_weight, out_bias, dtype, n_hidden, *params):  # type: ignore[override]
         op = _LINEAR_POINTWISE
         weights, biases = params[:n_hidden], params[n_hidden:]
-        n_critics, batch, width = state_part.shape
-        n_actions = actions.shape[1]
+        batch, n_actions = actions.shape[:2]
+        obs_dim = features.shape[1]
         rows = batch * n_actions
-        flat_actions = actions.reshape(rows, -1).to(dtype)
-        state = state_part.to(dtype)
-        action_weight_c = action_weight.to(dtype)
+        inputs = th.empty((batch, n_actions, obs_dim + actions.shape[2]), dtype=dtype, device=features.device)
+        inputs[:, :, :obs_dim] = features.unsqueeze(1)
+        inputs[:, :, obs_dim:] = actions
+        inputs = inputs.view(rows, -1)
+        first_weight = th.cat([obs_weight, action_weight], dim=1).to(dtype)
+        first_bias = input_bias.to(dtype)
         weights_c = [weight.to(dtype) for weight in weights]
         biases_c = [bias.to(dtype) for bias in biases]
-        if dtype == th.float32:
-            out_parts = out_weight
-        else:
-            high = out_weight.to(dtype)
-            out_parts = th.cat([high, (out_weight - high.float()).to(dtype)], dim=2)  # (E, H, 2): high, low
+        out_parts = out_weight if dtype == th.float32 else split_bf16(out_weight)
+        n_critics = obs_weight.shape[0]
         q_values = []
         saved: list[th.Tensor] = []
         for member in range(n_critics):
-            hidden = op(flat_actions, action_weight_c[member].T, None, "none", [], "").view(batch, n_actions, width)
-            hidden = hidden.add_(state[member].unsqueeze(1)).relu_().view(rows, width)
+            hidden = op(inputs, first_weight[member].T, first_bias[member, 0], "relu", [], "")
             saved.append(hidden)
             for weight, bias in zip(weights_c, biases_c):
                 hidden = op(hidden, weight[member].T, bias[member, 0], "relu", [], "")
                 saved.append(hidden)
-            first = op(hidden, out_parts[member].T, None, "none", [], "")
-            if dtype == th.float32:
-                q = first.squeeze(1)
-            else:
-                residual = op.binary(hidden, first.neg(), out_parts[member].T, None, "add")
-                q = (first.float() + residual.float()).sum(dim=1)
-            q_values.append(q + out_bias[member, 0, 0])
+            q_values.append(_output_layer(hidden, out_parts[member]) + out_bias[member, 0, 0])
         ctx.dtype = dtype
-        ctx.shape = (n_critics, batch, n_actions, width, n_hidden)
-        ctx.save_for_backward(flat_actions, out_weight, *weights_c, *saved)
+        ctx.shape = (n_critics, batch, n_actions, obs_dim, n_hidden)
+        ctx.save_for_backward(inputs, obs_weight, out_weight, *weights_c, *saved)
         return th.stack(q_values).view(n_critics, batch, n_actions)
 
     @staticmethod
     def backward(ctx, grad_q):  # type: ignore[override]
         op = _LINEAR_POINTWISE
-        n_critics, batch, n_actions, width, n_hidden = ctx.shape
+        n_critics, batch, n_actions, obs_dim, n_hidden = ctx.shape
         dtype = ctx.dtype
-        flat_actions, out_weight, *rest = ctx.saved_tensors
+        inputs, obs_weight, out_weight, *rest = ctx.saved_tensors
         weights_c, saved = rest[:n_hidden], rest[n_hidden:]
         layers = n_hidden + 1
         rows = batch * n_actions
+        width = obs_weight.shape[2]
         grad_q = grad_q.reshape(n_critics, rows, 1)
         out_weight_c = out_weight.to(dtype)
-        grad_state = grad_q.new_empty(n_critics, batch, width)
-        grad_action_weight = grad_q.new_empty(n_critics, flat_actions.shape[1], width)
+        grad_first = grad_q.new_empty(n_critics, inputs.shape[1], width)
+        grad_input_bias = grad_q.new_empty(n_critics, 1, width)
         grad_out_weight = th.empty_like(out_weight)
-        grad_weights = [th.empty(weight.shape, dtype=th.float32) for weight in weights_c]
+        grad_weights = [grad_q.new_empty(weight.shape) for weight in weights_c]
         grad_biases = [grad_q.new_empty(n_critics, 1, weight.shape[2]) for weight in weights_c]
         grad_out_bias = grad_q.sum(dim=1, keepdim=True)
+        grad_features = None
         for member in range(n_critics):
             hiddens = saved[member * layers : (member + 1) * layers]
             grad = grad_q[member].to(dtype)
             grad_out_weight[member] = (hiddens[-1].T @ grad).float()
             grad_hidden = grad @ out_weight_c[member].T
             for index in range(n_hidden - 1, -1, -1):
-                grad_pre = th.ops.aten.threshold_backward(grad_hidden, hiddens[index + 1], 0)
+                grad_pre = _relu_backward_(grad_hidden, hiddens[index + 1])
                 grad_weights[index][member] = (hiddens[index].T @ grad_pre).float()
-                grad_biases[index][member, 0] = grad_pre.sum(dim=0)  # accumulates in fp32 (an fp32 dtype= would copy first)
+                grad_biases[index][member, 0] = grad_pre.sum(dim=0)  # accumulates in fp32 (dtype= would copy first)
                 grad_hidden = op(grad_pre, weights_c[index][member], None, "none", [], "")
-            grad_pre = th.ops.aten.threshold_backward(grad_hidden, hiddens[0], 0)
-            grad_action_weight[member] = (flat_actions.T @ grad_pre).float()
-            grad_state[member] = grad_pre.view(batch, n_actions, width).sum(dim=1)
-        return grad_state, None, grad_action_weight, grad_out_weight, grad_out_bias, None, None, *grad_weights, *grad_biases
+            grad_pre = _relu_backward_(grad_hidden, hiddens[0])
+            grad_first[member] = (inputs.T @ grad_pre).float()
+            grad_input_bias[member, 0] = grad_pre.sum(dim=0)
+            if ctx.needs_input_grad[0]:
+                per_state = grad_pre.view(batch, n_actions, width).sum(dim=1).float() @ obs_weight[member].T
+                grad_features = per_state if grad_features is None else grad_features + per_state
+        grad_obs_weight, grad_action_weight = grad_first[:, :obs_dim], grad_first[:, obs_dim:]
+        return (
+            grad_features,
+            None,
+            grad_obs_weight,
+            grad_action_weight,
+            grad_input_bias,
+            grad_out_weight,
+            grad_out_bias,
+            None,
+            None,
+            *grad_weights,
+            *grad_biases,
+        )
 
 
 class CQLActor(Actor):
@@ -314,12 +358,12 @@ class EnsembleCritic(BaseModel):
             features = self.extract_features(obs, self.features_extractor)
         batch = features.shape[0]
         if actions.dim() == 3 and self._can_fuse(features, actions):
-            # the state part in fp32 through autograd (B rows only), the B * K action rows through the fused kernels
-            state_part = th.baddbmm(self.input_bias, features.unsqueeze(0).expand(self.n_critics, -1, -1), self.obs_weight)
             return _FusedEnsembleMLP.apply(
-                state_part,
+                features,
                 actions,
+                self.obs_weight,
                 self.action_weight,
+                self.input_bias,
                 self.weights[-1],
                 self.biases[-1],
                 th.bfloat16 if self.use_bf16 else th.float32,
