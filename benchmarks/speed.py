@@ -100,7 +100,7 @@ class D3rlpyWorker:
 
 
 # ---------------------------------------------------------------------------------------------- sb3_road steps
-def make_model(algo: str, qf: list[int], precision: str, dataset, seed: int = 0, **kwargs):
+def make_model(algo: str, qf: list[int], precision: str, dataset, seed: int = 0, device: str = "cpu", **kwargs):
     from sb3_road import CQL, CalQL
 
     cls = {"CalQL": CalQL, "CQL": CQL}[algo]
@@ -113,7 +113,7 @@ def make_model(algo: str, qf: list[int], precision: str, dataset, seed: int = 0,
         cql_lagrange=True,
         cql_n_actions=10,
         batch_size=256,
-        device="cpu",
+        device=device,
         seed=seed,
         **kwargs,
     )
