@@ -7,7 +7,7 @@ Usage (from the repository root)::
     python benchmarks/learning_check.py [--seeds 0 1 2] [--steps 1500]
 
 Reports per seed and precision: the normalized score (success rate over 20 deterministic episodes, the
-dataset's reference scores being 0 and 1), the critic's mean Q on the dataset's (s, a) and the mean
+dataset's reference scores being 0 and 1) every ``--every`` gradient steps, the critic's mean Q on the dataset's (s, a) and the mean
 Monte-Carlo return-to-go there (the Q scale), and the wall time. Rewards go through the antmaze transform of
 the Cal-QL code (``reward_scale=10, reward_bias=-5``), so that Q-values reach tens (about -50 here) and the
 output layer's precision matters. Writes ``benchmarks/results/learning-<UTC time>.json``.
@@ -33,7 +33,11 @@ from sb3_road import CalQL  # noqa: E402
 from tests.conftest import PointEnv, make_point_dataset  # noqa: E402
 
 
-def run(seed: int, precision: str, steps: int) -> dict:
+def checkpoints(steps: int, every: int) -> list[int]:
+    return sorted({*range(every, steps, every), steps})
+
+
+def run(seed: int, precision: str, steps: int, every: int) -> dict:
     dataset = make_point_dataset()
     env = PointEnv()
     model = CalQL(
@@ -49,10 +53,16 @@ def run(seed: int, precision: str, steps: int) -> dict:
         device="cpu",
         seed=seed,
     )
-    start = time.perf_counter()
-    model.pretrain(steps, log_interval=10**9)
-    seconds = time.perf_counter() - start
-    success, _ = evaluate_policy(model, env, n_eval_episodes=20, deterministic=True)
+    curve = {}
+    seconds = 0.0
+    done = 0
+    for checkpoint in checkpoints(steps, every):
+        start = time.perf_counter()
+        model.pretrain(checkpoint - done, log_interval=10**9)
+        seconds += time.perf_counter() - start
+        done = checkpoint
+        success, _ = evaluate_policy(model, env, n_eval_episodes=20, deterministic=True)
+        curve[checkpoint] = float(dataset.normalized_score(success))
     buffer = model.replay_buffer
     with th.no_grad():
         data = buffer._offline  # type: ignore[union-attr]
@@ -61,7 +71,8 @@ def run(seed: int, precision: str, steps: int) -> dict:
     return {
         "seed": seed,
         "precision": precision,
-        "normalized_score": float(dataset.normalized_score(success)),
+        "normalized_score": curve[steps],
+        "score_curve": curve,
         "mean_q_dataset": float(q.mean()),
         "mean_mc_return_dataset": float(data["mc_returns"][finite].mean()),
         "seconds": seconds,
@@ -72,6 +83,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--steps", type=int, default=1500)
+    parser.add_argument("--every", type=int, default=250, help="evaluate every this many gradient steps")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     th.set_num_threads(args.threads)
@@ -79,7 +91,7 @@ def main() -> None:
     runs = []
     for seed in args.seeds:
         for precision in ("fp32", "bf16"):
-            runs.append(run(seed, precision, args.steps))
+            runs.append(run(seed, precision, args.steps, args.every))
             print(json.dumps(runs[-1]), flush=True)
     summary = {}
     for precision in ("fp32", "bf16"):
@@ -97,6 +109,13 @@ def main() -> None:
     for precision, values in summary.items():
         score, q, seconds = values["normalized_score"], values["mean_q_dataset"], values["seconds"]
         print(f"| {precision} | {score[0]:.2f} ± {score[1]:.2f} | {q[0]:.2f} ± {q[1]:.2f} | {seconds[0]:.0f} |")
+    print("\nnormalized score along pre-training (mean over seeds):")
+    print("| precision | " + " | ".join(f"{c} steps" for c in checkpoints(args.steps, args.every)) + " |")
+    print("| --- |" + " --- |" * len(checkpoints(args.steps, args.every)))
+    for precision in ("fp32", "bf16"):
+        chosen = [r for r in runs if r["precision"] == precision]
+        means = [statistics.mean(r["score_curve"][c] for r in chosen) for c in checkpoints(args.steps, args.every)]
+        print(f"| {precision} | " + " | ".join(f"{m:.2f}" for m in means) + " |")
     print(f"per seed: {[(r['seed'], r['precision'], round(r['normalized_score'], 2), round(r['mean_q_dataset'], 2)) for r in runs]}")
     print(f"mean MC return on the dataset: {runs[0]['mean_mc_return_dataset']:.2f}; raw data: {out}")
 
