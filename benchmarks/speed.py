@@ -139,8 +139,8 @@ def count_step_flops(qf: list[int], dataset) -> float:
 
 
 # ---------------------------------------------------------------------------------------------- machine
-def matmul_peak(threads: int, repeats: int = 7) -> dict[str, float]:
-    """Best GFLOP/s over a few GEMM shapes (square, and the critic's own), fp32 and bf16."""
+def matmul_peak(threads: int, repeats: int = 15) -> dict[str, float]:
+    """Best GFLOP/s over a few GEMM shapes (square, and the critic's own) and repeats, fp32 and bf16."""
     th.set_num_threads(threads)
     shapes = [(2048, 2048, 2048), (7936, 256, 256), (256, 7936, 256)]
     result = {}
@@ -154,7 +154,7 @@ def matmul_peak(threads: int, repeats: int = 7) -> dict[str, float]:
                 start = time.perf_counter()
                 a @ b
                 times.append(time.perf_counter() - start)
-            best = max(best, 2 * m * k * n / statistics.median(times) / 1e9)
+            best = max(best, 2 * m * k * n / min(times) / 1e9)  # the peak: the fastest run seen
         result[str(dtype).replace("torch.", "")] = best
     return result
 
@@ -273,24 +273,27 @@ def dataset_memory(n: int = 1_000_000) -> dict[str, float]:
     }
 
 
-def online_overhead(env_steps: int = 200) -> dict[str, float]:
-    """Time per env step of CalQL.learn outside train() (policy forward, env step, buffer add, callbacks, logging)."""
-    model = make_model("CalQL", [256, 256], "auto", synthetic_dataset(10_000), learning_starts=0)
-    spent = {"train": 0.0}
-    train = model.train
+def online_overhead(env_steps: int = 2000) -> dict[str, float]:
+    """
+    Time per env step of CalQL.learn() outside the gradient step: policy forward, env step, MixedReplayBuffer.add
+    (with its return-to-go bookkeeping), SB3's callbacks and logging. ``gradient_steps=0`` leaves train() out.
+    """
+    from stable_baselines3 import SAC
 
-    def timed_train(*args, **kwargs):
-        start = time.perf_counter()
-        train(*args, **kwargs)
-        spent["train"] += time.perf_counter() - start
-
-    model.train = timed_train  # type: ignore[method-assign]
-    model.learn(20)
-    spent["train"] = 0.0
-    start = time.perf_counter()
-    model.learn(env_steps, reset_num_timesteps=False)
-    total = time.perf_counter() - start
-    return {"us_per_env_step_outside_train": (total - spent["train"]) / env_steps * 1e6, "env_steps": env_steps}
+    calql = make_model("CalQL", [256, 256], "auto", synthetic_dataset(10_000), learning_starts=0, gradient_steps=0)
+    # the same loop in plain SB3 (SAC, its ReplayBuffer, the same actor), for reference
+    sac = SAC("MlpPolicy", DoorSizedEnv(), learning_starts=0, gradient_steps=0, policy_kwargs=dict(net_arch=[256, 256]), device="cpu")
+    result = {"env_steps": env_steps}
+    for name, model in (("sb3_road_calql", calql), ("sb3_sac", sac)):
+        model.learn(100)
+        rates = []
+        for _ in range(3):
+            start = time.perf_counter()
+            model.learn(env_steps, reset_num_timesteps=False)
+            rates.append((time.perf_counter() - start) / env_steps * 1e6)
+        result[f"{name}_us_per_env_step"] = statistics.median(rates)
+    result["us_per_env_step_outside_train"] = result["sb3_road_calql_us_per_env_step"]
+    return result
 
 
 # ---------------------------------------------------------------------------------------------- main
@@ -415,8 +418,8 @@ def main() -> None:
             f"| 1M-transition dataset: raw arrays | {m['raw_arrays_mib']:.0f} MiB |\n"
             f"| peak RSS growth loading it (npz -> OfflineDataset -> MixedReplayBuffer) | {m['peak_rss_growth_mib']:.0f} MiB "
             f"= {m['peak_ratio']:.2f}x raw (after: {m['final_rss_growth_mib']:.0f} MiB) |\n"
-            f"| online loop outside `train()`, per env step (no-op env of door sizes, CalQL 256x2) | "
-            f"{o['us_per_env_step_outside_train']:.0f} µs |"
+            f"| online loop outside `train()`, per env step (no-op env of door sizes, CalQL 256x2, gradient_steps=0) | "
+            f"{o['sb3_road_calql_us_per_env_step']:.0f} µs (plain SB3 SAC, same loop: {o['sb3_sac_us_per_env_step']:.0f} µs) |"
         )
     markdown = "\n".join(text)
     print(markdown)
