@@ -95,7 +95,7 @@ class _FusedEnsembleMLP(th.autograd.Function):
 
     Each layer is one fused matmul + bias + ReLU kernel per critic (autograd's version costs a bias broadcast
     copy, a separate ReLU and, under autocast, bf16/fp32 copies of the activations). The first layer takes
-    ``[state | action]`` rows, built in the compute dtype (a small copy, far cheaper than adding a broadcast
+    ``[state | action | 1]`` rows (the 1 for the bias), built in the compute dtype (a small copy, far cheaper than adding a broadcast
     state part to the (B * K, H) activations and summing its gradient back). In bf16, the output layer stays
     exact to about 2^-17 of |Q| without an fp32 copy of the last hidden layer: its weight is split into a bf16
     high and low part, and a second pass computes the rounding residual of the first inside the kernel's fp32
@@ -110,12 +110,15 @@ class _FusedEnsembleMLP(th.autograd.Function):
         batch, n_actions = actions.shape[:2]
         obs_dim = features.shape[1]
         rows = batch * n_actions
-        inputs = th.empty((batch, n_actions, obs_dim + actions.shape[2]), dtype=dtype, device=features.device)
+        # rows [state | action | 1]: the trailing 1 carries the first layer's bias, whose gradient then comes out of
+        # the weight-gradient matmul (no separate sum over the B * K rows)
+        action_end = obs_dim + actions.shape[2]
+        inputs = th.empty((batch, n_actions, action_end + 1), dtype=dtype, device=features.device)
         inputs[:, :, :obs_dim] = features.unsqueeze(1)
-        inputs[:, :, obs_dim:] = actions
+        inputs[:, :, obs_dim:action_end] = actions
+        inputs[:, :, action_end] = 1.0
         inputs = inputs.view(rows, -1)
-        first_weight = th.cat([obs_weight, action_weight], dim=1).to(dtype)
-        first_bias = input_bias.to(dtype)
+        first_weight = th.cat([obs_weight, action_weight, input_bias], dim=1).to(dtype)
         weights_c = [weight.to(dtype) for weight in weights]
         biases_c = [bias.to(dtype) for bias in biases]
         out_parts = out_weight if dtype == th.float32 else split_bf16(out_weight)
@@ -123,7 +126,7 @@ class _FusedEnsembleMLP(th.autograd.Function):
         q_values = []
         saved: list[th.Tensor] = []
         for member in range(n_critics):
-            hidden = op(inputs, first_weight[member].T, first_bias[member, 0], "relu", [], "")
+            hidden = op(inputs, first_weight[member].T, None, "relu", [], "")
             saved.append(hidden)
             for weight, bias in zip(weights_c, biases_c):
                 hidden = op(hidden, weight[member].T, bias[member, 0], "relu", [], "")
@@ -147,7 +150,6 @@ class _FusedEnsembleMLP(th.autograd.Function):
         grad_q = grad_q.reshape(n_critics, rows, 1)
         out_weight_c = out_weight.to(dtype)
         grad_first = grad_q.new_empty(n_critics, inputs.shape[1], width)
-        grad_input_bias = grad_q.new_empty(n_critics, 1, width)
         grad_out_weight = th.empty_like(out_weight)
         grad_weights = [grad_q.new_empty(weight.shape) for weight in weights_c]
         grad_biases = [grad_q.new_empty(n_critics, 1, weight.shape[2]) for weight in weights_c]
@@ -165,11 +167,11 @@ class _FusedEnsembleMLP(th.autograd.Function):
                 grad_hidden = op(grad_pre, weights_c[index][member], None, "none", [], "")
             grad_pre = _relu_backward_(grad_hidden, hiddens[0])
             grad_first[member] = (inputs.T @ grad_pre).float()
-            grad_input_bias[member, 0] = grad_pre.sum(dim=0)
             if ctx.needs_input_grad[0]:
                 per_state = grad_pre.view(batch, n_actions, width).sum(dim=1).float() @ obs_weight[member].T
                 grad_features = per_state if grad_features is None else grad_features + per_state
-        grad_obs_weight, grad_action_weight = grad_first[:, :obs_dim], grad_first[:, obs_dim:]
+        grad_obs_weight, grad_action_weight = grad_first[:, :obs_dim], grad_first[:, obs_dim:-1]
+        grad_input_bias = grad_first[:, -1:]
         return (
             grad_features,
             None,
