@@ -73,6 +73,10 @@ def main() -> None:
         algo = algos[key]
         stamps: list[float] = []
         steps = int(request["steps"])
+
+        def stamp(algo_, epoch, total_step, stamps=stamps):
+            stamps.append(time.perf_counter())
+
         algo.fit(
             dataset,
             n_steps=steps + 1,
@@ -81,7 +85,7 @@ def main() -> None:
             show_progress=False,
             save_interval=10**9,
             evaluators=None,
-            callback=lambda algo_, epoch, total_step: stamps.append(time.perf_counter()),
+            callback=stamp,
         )
         elapsed = stamps[-1] - stamps[0]
         print(json.dumps({"steps_per_s": (len(stamps) - 1) / elapsed, "steps": len(stamps) - 1}), flush=True)

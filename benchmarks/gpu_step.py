@@ -54,7 +54,15 @@ def main() -> None:
                     start = time.perf_counter()
                     model.pretrain(args.steps, log_interval=10**9)  # its one .tolist() per call synchronises
                     rates.append(args.steps / (time.perf_counter() - start))
-                results.append({"config": name, "algo": algo, "precision": precision, "steps_per_s": statistics.median(rates), "all": rates})
+                results.append(
+                    {
+                        "config": name,
+                        "algo": algo,
+                        "precision": precision,
+                        "steps_per_s": statistics.median(rates),
+                        "all": rates,
+                    }
+                )
                 print(json.dumps(results[-1]), flush=True)
                 del model
     out = os.environ.get("OUT")

@@ -7,7 +7,8 @@ Usage (from the repository root)::
     python benchmarks/learning_check.py [--seeds 0 1 2] [--steps 1500]
 
 Reports per seed and precision: the normalized score (success rate over 20 deterministic episodes, the
-dataset's reference scores being 0 and 1) every ``--every`` gradient steps, the critic's mean Q on the dataset's (s, a) and the mean
+dataset's reference scores being 0 and 1) every ``--every`` gradient steps, the critic's mean Q on the
+dataset's (s, a) and the mean
 Monte-Carlo return-to-go there (the Q scale), and the wall time. Rewards go through the antmaze transform of
 the Cal-QL code (``reward_scale=10, reward_bias=-5``), so that Q-values reach tens (about -50 here) and the
 output layer's precision matters. Writes ``benchmarks/results/learning-<UTC time>.json``.
@@ -97,7 +98,10 @@ def main() -> None:
     for precision in ("fp32", "bf16"):
         chosen = [r for r in runs if r["precision"] == precision]
         summary[precision] = {
-            key: (statistics.mean(r[key] for r in chosen), statistics.stdev(r[key] for r in chosen) if len(chosen) > 1 else 0.0)
+            key: (
+                statistics.mean(r[key] for r in chosen),
+                statistics.stdev(r[key] for r in chosen) if len(chosen) > 1 else 0.0,
+            )
             for key in ("normalized_score", "mean_q_dataset", "seconds")
         }
     result = {"started_utc": started.isoformat(timespec="seconds"), "args": vars(args), "runs": runs, "summary": summary}
@@ -116,7 +120,10 @@ def main() -> None:
         chosen = [r for r in runs if r["precision"] == precision]
         means = [statistics.mean(r["score_curve"][c] for r in chosen) for c in checkpoints(args.steps, args.every)]
         print(f"| {precision} | " + " | ".join(f"{m:.2f}" for m in means) + " |")
-    print(f"per seed: {[(r['seed'], r['precision'], round(r['normalized_score'], 2), round(r['mean_q_dataset'], 2)) for r in runs]}")
+    print(
+        "per seed: "
+        + str([(r["seed"], r["precision"], round(r["normalized_score"], 2), round(r["mean_q_dataset"], 2)) for r in runs])
+    )
     print(f"mean MC return on the dataset: {runs[0]['mean_mc_return_dataset']:.2f}; raw data: {out}")
 
 

@@ -69,7 +69,11 @@ def main() -> None:
     print(f"steps/s {args.steps / (time.perf_counter() - start):.2f}")
     with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
         model.pretrain(args.steps, log_interval=10**9)
-    print(prof.key_averages(group_by_input_shape=True).table(sort_by="self_cpu_time_total", row_limit=args.rows, max_name_column_width=40, max_shapes_column_width=70))
+    print(
+        prof.key_averages(group_by_input_shape=True).table(
+            sort_by="self_cpu_time_total", row_limit=args.rows, max_name_column_width=40, max_shapes_column_width=70
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -236,7 +236,8 @@ dataset = OfflineDataset.from_npz({path!r})
 buffer = MixedReplayBuffer(1_000_000, env.observation_space, env.action_space, device='cpu', dataset=dataset)
 with buffer.offline_only():
     buffer.sample(256)
-raw = sum(getattr(dataset, k).nbytes for k in ('observations', 'actions', 'rewards', 'next_observations', 'terminals', 'timeouts'))
+keys = ('observations', 'actions', 'rewards', 'next_observations', 'terminals', 'timeouts')
+raw = sum(getattr(dataset, k).nbytes for k in keys)
 print(base, rss_kib('VmHWM:'), rss_kib('VmRSS:'), raw)
 """
 
@@ -282,7 +283,9 @@ def online_overhead(env_steps: int = 2000) -> dict[str, float]:
 
     calql = make_model("CalQL", [256, 256], "auto", synthetic_dataset(10_000), learning_starts=0, gradient_steps=0)
     # the same loop in plain SB3 (SAC, its ReplayBuffer, the same actor), for reference
-    sac = SAC("MlpPolicy", DoorSizedEnv(), learning_starts=0, gradient_steps=0, policy_kwargs=dict(net_arch=[256, 256]), device="cpu")
+    sac = SAC(
+        "MlpPolicy", DoorSizedEnv(), learning_starts=0, gradient_steps=0, policy_kwargs=dict(net_arch=[256, 256]), device="cpu"
+    )
     result = {"env_steps": env_steps}
     for name, model in (("sb3_road_calql", calql), ("sb3_sac", sac)):
         model.learn(100)
@@ -321,7 +324,12 @@ def run_steps(args, threads: int) -> dict:
         print(f"  round {round_index + 1}/{args.rounds} done, load {loads[-1]}", flush=True)
     if worker is not None:
         worker.close()
-    return {"threads": threads, "samples": samples, "median": {k: statistics.median(v) for k, v in samples.items()}, "load": loads}
+    return {
+        "threads": threads,
+        "samples": samples,
+        "median": {k: statistics.median(v) for k, v in samples.items()},
+        "load": loads,
+    }
 
 
 def table(result: dict) -> str:
@@ -329,8 +337,10 @@ def table(result: dict) -> str:
     for block in result["steps"]:
         threads = block["threads"]
         peak = result["matmul_peak_gflops"][str(threads)]
-        lines.append(f"\n**{threads} thread(s)**, matmul peak measured: fp32 {peak['float32']:.0f} GFLOP/s, "
-                     f"bf16 {peak['bfloat16']:.0f} GFLOP/s; load average during the steps: {block['load'][0]} -> {block['load'][-1]}\n")
+        lines.append(
+            f"\n**{threads} thread(s)**, matmul peak measured: fp32 {peak['float32']:.0f} GFLOP/s, "
+            f"bf16 {peak['bfloat16']:.0f} GFLOP/s; load average during the steps: {block['load'][0]} -> {block['load'][-1]}\n"
+        )
         lines.append("| implementation | Q 256x2 steps/s | x d3rlpy | % of peak | Q 256x4 steps/s | x d3rlpy | % of peak |")
         lines.append("| --- | --- | --- | --- | --- | --- | --- |")
         median = block["median"]
@@ -345,7 +355,11 @@ def table(result: dict) -> str:
                     continue
                 gflops = result["step_gflop"][config] * value
                 dtype = "bfloat16" if "bf16" in impl else "float32"
-                row += [f"{value:.2f}", f"{value / reference:.2f}x" if reference else "-", f"{100 * gflops / peak[dtype]:.0f}% ({dtype[:4]})"]
+                row += [
+                    f"{value:.2f}",
+                    f"{value / reference:.2f}x" if reference else "-",
+                    f"{100 * gflops / peak[dtype]:.0f}% ({dtype[:4]})",
+                ]
             lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
 
@@ -404,16 +418,21 @@ def main() -> None:
     out = HERE / "results" / f"speed-{started.strftime('%Y%m%dT%H%M%SZ')}.json"
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
-    text = [f"Run {result['started_utc']} -> {result['finished_utc']}, `{result['command']}`, CPU: {result['cpu'].get('Model name')} "
-            f"({result['cpu'].get('CPU(s)')} CPUs), torch {th.__version__}; load average at start {result['load_at_start']}, "
-            f"at end {result['load_at_end']}. One step = {result['step_gflop']['256x2']:.1f} GFLOP (Q 256x2), "
-            f"{result['step_gflop']['256x4']:.1f} GFLOP (Q 256x4). Raw data: `benchmarks/results/{out.name}`.", table(result)]
+    text = [
+        f"Run {result['started_utc']} -> {result['finished_utc']}, `{result['command']}`, "
+        f"CPU: {result['cpu'].get('Model name')} "
+        f"({result['cpu'].get('CPU(s)')} CPUs), torch {th.__version__}; load average at start {result['load_at_start']}, "
+        f"at end {result['load_at_end']}. One step = {result['step_gflop']['256x2']:.1f} GFLOP (Q 256x2), "
+        f"{result['step_gflop']['256x4']:.1f} GFLOP (Q 256x4). Raw data: `benchmarks/results/{out.name}`.",
+        table(result),
+    ]
     if "buffer_sample" in result:
         b, m, o = result["buffer_sample"], result["dataset_memory"], result["online_loop"]
         text.append(
             f"\n| other measurement | value |\n| --- | --- |\n"
             f"| SB3 `ReplayBuffer.sample(256)`, 1M transitions | {b['sb3_replay_buffer_us']:.0f} µs |\n"
-            f"| `MixedReplayBuffer.sample(256)`, offline only (pre-training), 1M offline | {b['mixed_offline_only_us']:.0f} µs |\n"
+            f"| `MixedReplayBuffer.sample(256)`, offline only (pre-training), 1M offline | "
+            f"{b['mixed_offline_only_us']:.0f} µs |\n"
             f"| `MixedReplayBuffer.sample(256)`, m = 0.5, 1M offline + 500k online | {b['mixed_half_offline_us']:.0f} µs |\n"
             f"| 1M-transition dataset: raw arrays | {m['raw_arrays_mib']:.0f} MiB |\n"
             f"| peak RSS growth loading it (npz -> OfflineDataset -> MixedReplayBuffer) | {m['peak_rss_growth_mib']:.0f} MiB "

@@ -49,7 +49,7 @@ def test_fused_fp32_path_equals_autograd(point_env, point_dataset, net_arch):
     q_plain, grads_plain = _q_and_grads(critic, obs, actions, fused=False, bf16=False)
     q_fused, grads_fused = _q_and_grads(critic, obs, actions, fused=True, bf16=False)
     np.testing.assert_allclose(q_fused.numpy(), q_plain.numpy(), rtol=1e-5, atol=1e-6)
-    for fused, plain in zip(grads_fused, grads_plain):
+    for fused, plain in zip(grads_fused, grads_plain, strict=True):
         np.testing.assert_allclose(fused.numpy(), plain.numpy(), rtol=1e-4, atol=1e-5)
 
 

@@ -95,12 +95,11 @@ class _FusedEnsembleMLP(th.autograd.Function):
 
     Each layer is one fused matmul + bias + ReLU kernel per critic (autograd's version costs a bias broadcast
     copy, a separate ReLU and, under autocast, bf16/fp32 copies of the activations). The first layer takes
-    ``[state | action | 1]`` rows (the 1 for the bias), built in the compute dtype (a small copy, far cheaper than adding a broadcast
-    state part to the (B * K, H) activations and summing its gradient back). In bf16, the output layer stays
-    exact to about 2^-17 of |Q| without an fp32 copy of the last hidden layer: its weight is split into a bf16
-    high and low part, and a second pass computes the rounding residual of the first inside the kernel's fp32
-    accumulator (``binary add`` post-op); Q = q_1 + residual is returned in fp32. Gradients are returned in
-    fp32, for the fp32 master weights. The actions get no gradient.
+    ``[state | action | 1]`` rows (the 1 for the bias), built in the compute dtype (a small copy, far cheaper
+    than adding a broadcast state part to the (B * K, H) activations and summing its gradient back). In bf16,
+    the output layer stays exact to about 2^-17 of |Q| without an fp32 copy of the last hidden layer (see
+    :func:`_output_layer`). Gradients are returned in fp32, for the fp32 master weights. The actions get no
+    gradient.
     """
 
     @staticmethod
@@ -128,7 +127,7 @@ class _FusedEnsembleMLP(th.autograd.Function):
         for member in range(n_critics):
             hidden = op(inputs, first_weight[member].T, None, "relu", [], "")
             saved.append(hidden)
-            for weight, bias in zip(weights_c, biases_c):
+            for weight, bias in zip(weights_c, biases_c, strict=True):
                 hidden = op(hidden, weight[member].T, bias[member, 0], "relu", [], "")
                 saved.append(hidden)
             q_values.append(_output_layer(hidden, out_parts[member]) + out_bias[member, 0, 0])
@@ -293,7 +292,9 @@ class EnsembleCritic(BaseModel):
         share_features_extractor: bool = False,
         orthogonal_init: bool = False,
     ):
-        super().__init__(observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images)
+        super().__init__(
+            observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images
+        )
         if len(net_arch) == 0:
             raise ValueError("EnsembleCritic needs at least one hidden layer in net_arch['qf'].")
         action_dim = get_action_dim(self.action_space)
