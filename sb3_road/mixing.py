@@ -77,7 +77,7 @@ def _check_fraction(name: str, value: float) -> float:
 
 
 def _check_arms(arms: Sequence[float]) -> tuple[float, ...]:
-    if isinstance(arms, (str, bytes)) or not isinstance(arms, Sequence) and not isinstance(arms, np.ndarray):
+    if isinstance(arms, (str, bytes)) or (not isinstance(arms, Sequence) and not isinstance(arms, np.ndarray)):
         raise ValueError(f"`arms` must be a sequence of fractions in [0, 1], got {arms!r}")
     if len(arms) == 0:
         raise ValueError("`arms` is empty: give at least one candidate fraction, e.g. arms=(0.1, 0.2, 0.3, 0.4, 0.5)")
@@ -115,7 +115,9 @@ def _check_reward(reward: float) -> float:
 
 def _progress_fraction(progress: "TrainingProgress | float | None", who: str) -> float:
     if progress is None:
-        raise ValueError(f"{who} reads the training progress: call choose(progress) with a TrainingProgress or a float in [0, 1]")
+        raise ValueError(
+            f"{who} reads the training progress: call choose(progress) with a TrainingProgress or a float in [0, 1]"
+        )
     if isinstance(progress, TrainingProgress):
         return progress.fraction
     return _check_fraction("progress", progress)
@@ -375,7 +377,9 @@ class UCB(_ArmStrategy):
     name = "ucb"
     BONUSES: ClassVar[tuple[str, ...]] = ("paper", "ucb1")
 
-    def __init__(self, arms: Sequence[float] = PAPER_ARMS, c: float = 1.0, bonus: str = "paper", seed: int | None = None) -> None:
+    def __init__(
+        self, arms: Sequence[float] = PAPER_ARMS, c: float = 1.0, bonus: str = "paper", seed: int | None = None
+    ) -> None:
         super().__init__(arms, seed)
         self.c = _check_c(c)
         if bonus not in self.BONUSES:
@@ -533,9 +537,7 @@ class SlidingWindowUCB(UCB):
         self.recent = [[int(arm), float(reward)] for arm, reward in state["recent"]]
 
     def __repr__(self) -> str:
-        return (
-            f"SlidingWindowUCB(arms={self._arms}, c={self.c}, window={self.window}, bonus={self.bonus!r}, seed={self.seed})"
-        )
+        return f"SlidingWindowUCB(arms={self._arms}, c={self.c}, window={self.window}, bonus={self.bonus!r}, seed={self.seed})"
 
 
 class DelayedUCB(UCB):
