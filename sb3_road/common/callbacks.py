@@ -1,0 +1,263 @@
+"""
+Callbacks that wire a mixing strategy (:mod:`sb3_road.mixing`) to a :class:`~sb3_road.common.buffers.MixedReplayBuffer`.
+
+ROAD (Adaptive Offline Data Replay in Offline-to-Online Reinforcement Learning, Algorithm 1) as an SB3 callback:
+the environment steps of an interval are collected (line 4-6), the mean return of the episodes that ended in it
+is handed to the bandit (Eq. 1-2, line 7), and the bandit's next fraction is written into the buffer before the
+next gradient step (line 8-10). The update runs in ``_on_step`` at the step that ends the interval: in SB3's
+off-policy ``collect_rollouts`` that is before the episode's ``dump_logs`` and before ``train()``.
+"""
+
+import json
+import os
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_road.common.buffers import MixedReplayBuffer
+from sb3_road.mixing import PAPER_ARMS, UCB, MixingStrategy, TrainingProgress
+
+__all__ = ["MixingCallback", "ROADCallback"]
+
+
+class MixingCallback(BaseCallback):
+    """
+    Choose the offline fraction of a :class:`~sb3_road.common.buffers.MixedReplayBuffer` with a mixing strategy.
+
+    Between two updates the callback collects the episodes that end (Monitor's ``info["episode"]``); at the end
+    of an interval it averages their rewards (Eq. 1), hands the mean to ``strategy.update()`` and writes
+    ``strategy.choose()`` into ``model.replay_buffer.offline_fraction``. An interval in which no episode ended
+    makes no update and the fraction stays. The update runs at the env step that ends the interval (in
+    ``_on_step``), so the new fraction is in the buffer before the next ``train()`` and the values it logs go
+    out with that episode's ``dump_logs``; per step the callback only checks ``dones`` (and, with
+    ``update_every_steps``, compares two integers).
+
+    Logged at every update: ``road/mixing_ratio``, ``road/reward`` and, for strategies with arms,
+    ``road/value/<arm>`` and ``road/count/<arm>``. :attr:`history` keeps one ``(step, m, reward)`` per update:
+    the env step at which the interval ended, the fraction that was in play during it and the reward it got.
+
+    :param strategy: the mixing strategy (e.g. :class:`sb3_road.mixing.UCB`)
+    :param update_every_episodes: update after this many finished episodes (default 1 when
+        ``update_every_steps`` is not given)
+    :param update_every_steps: update every this many environment steps instead
+    :param reward: what an episode is worth: ``"return"`` (Monitor's ``r``), ``"normalized_return"`` (with the
+        dataset's reference scores), ``"success"`` (``info["is_success"]`` at the episode's end), or None for
+        ``"normalized_return"`` when the buffer's dataset has reference scores and ``"return"`` otherwise
+    :param verbose: 1 to print every update
+    """
+
+    REWARDS = ("return", "normalized_return", "success")
+
+    def __init__(
+        self,
+        strategy: MixingStrategy,
+        update_every_episodes: int | None = None,
+        update_every_steps: int | None = None,
+        reward: str | None = None,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose)
+        if not isinstance(strategy, MixingStrategy):
+            raise ValueError(f"`strategy` must be a sb3_road.mixing.MixingStrategy, got {type(strategy).__name__}")
+        if update_every_episodes is not None and update_every_steps is not None:
+            raise ValueError("Give either `update_every_episodes` or `update_every_steps`, not both")
+        for name, value in (("update_every_episodes", update_every_episodes), ("update_every_steps", update_every_steps)):
+            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0):
+                raise ValueError(f"`{name}` must be a positive integer, got {value!r}")
+        if update_every_episodes is None and update_every_steps is None:
+            update_every_episodes = 1
+        if reward is not None and reward not in self.REWARDS:
+            raise ValueError(f"`reward` must be one of {self.REWARDS} or None, got {reward!r}")
+        self.strategy = strategy
+        self.update_every_episodes = None if update_every_episodes is None else int(update_every_episodes)
+        self.update_every_steps = None if update_every_steps is None else int(update_every_steps)
+        self.reward = reward
+        #: one ``(step, m, reward)`` per update
+        self.history: list[tuple[int, float, float]] = []
+        #: the fraction in play
+        self.mixing_ratio: float | None = None
+        self._episode_rewards: list[float] = []
+        self._interval_start = -1  # env step at which the interval began; -1 before the first learn()
+
+    # --- wiring -------------------------------------------------------------------------------------------------
+
+    def _init_callback(self) -> None:
+        buffer = getattr(self.model, "replay_buffer", None)
+        if not isinstance(buffer, MixedReplayBuffer):
+            raise ValueError(
+                f"MixingCallback needs a model whose replay buffer is a MixedReplayBuffer, got {type(buffer).__name__}; "
+                "pass replay_buffer_class=MixedReplayBuffer, replay_buffer_kwargs=dict(dataset=...) to the algorithm"
+            )
+        if buffer.mode == "buffer":
+            raise ValueError(
+                "The replay buffer is in mode 'buffer' (the Buffer baseline), which ignores offline_fraction; "
+                "use mode='mixed' with a MixingCallback, or no callback for the Buffer baseline"
+            )
+        has_refs = bool(buffer.dataset.has_reference_scores)
+        if self.reward is None:
+            self.reward = "normalized_return" if has_refs else "return"
+        elif self.reward == "normalized_return" and not has_refs:
+            raise ValueError(
+                "`reward='normalized_return'` needs the dataset's reference scores (ref_min_score, ref_max_score), "
+                "and this buffer's dataset has none; use reward='return' or give the dataset its reference scores"
+            )
+        self._buffer = buffer
+
+    def _progress(self) -> TrainingProgress:
+        return TrainingProgress(int(self.model.num_timesteps), int(getattr(self.model, "_total_timesteps", 0)))
+
+    def _set_fraction(self, m: float) -> None:
+        self.mixing_ratio = float(m)
+        self._buffer.offline_fraction = self.mixing_ratio
+
+    def _on_training_start(self) -> None:
+        # choose() is idempotent between updates: a fresh strategy makes its first choice,
+        # a restored one returns the choice it had made before it was saved
+        self._set_fraction(self.strategy.choose(self._progress()))
+        self.logger.record("road/mixing_ratio", self.mixing_ratio)
+        num_timesteps = int(self.model.num_timesteps)
+        if self._interval_start < 0 or self._interval_start > num_timesteps:
+            self._interval_start = num_timesteps
+
+    # --- per step: look at `dones` (and count steps) ---------------------------------------------------------------
+
+    def _on_step(self) -> bool:
+        dones = self.locals["dones"]
+        if dones.any():
+            self._collect(dones)
+            if self.update_every_episodes is not None and len(self._episode_rewards) >= self.update_every_episodes:
+                self._end_interval()
+        if self.update_every_steps is not None and self.num_timesteps - self._interval_start >= self.update_every_steps:
+            self._end_interval()
+        return True
+
+    def _collect(self, dones: np.ndarray) -> None:
+        infos = self.locals["infos"]
+        for idx in np.flatnonzero(dones):
+            info = infos[idx]
+            if self.reward == "success":
+                if "is_success" not in info:
+                    raise ValueError(
+                        "`reward='success'` needs info['is_success'] at the end of each episode, and the env gives none; "
+                        "use reward='return' or an env that reports is_success"
+                    )
+                self._episode_rewards.append(float(info["is_success"]))
+            else:
+                episode = info.get("episode")
+                if episode is None:
+                    raise ValueError(
+                        "MixingCallback reads episode returns from info['episode']: wrap the env with "
+                        "stable_baselines3.common.monitor.Monitor (make_vec_env does it)"
+                    )
+                self._episode_rewards.append(float(episode["r"]))
+
+    # --- at the end of an interval: update ----------------------------------------------------------------------
+
+    def _interval_reward(self) -> float:
+        rewards = np.asarray(self._episode_rewards, dtype=np.float64)
+        if self.reward == "normalized_return":
+            rewards = np.asarray(self._buffer.dataset.normalized_score(rewards), dtype=np.float64)
+        return float(rewards.mean())  # Eq. 1
+
+    def _end_interval(self) -> None:
+        step = int(self.model.num_timesteps)
+        self._interval_start = step
+        if not self._episode_rewards:
+            return  # no finished episode: no update, m stays
+        reward = self._interval_reward()
+        self._episode_rewards = []
+        assert self.mixing_ratio is not None
+        self.history.append((step, self.mixing_ratio, reward))
+        self.strategy.update(reward)
+        self._set_fraction(self.strategy.choose(self._progress()))
+        self._log(reward)
+
+    def _log(self, reward: float) -> None:
+        self.logger.record("road/mixing_ratio", self.mixing_ratio)
+        self.logger.record("road/reward", reward)
+        arms = self.strategy.arms
+        if arms is not None:
+            values, counts = self.strategy.arm_values(), self.strategy.arm_counts()
+            assert values is not None and counts is not None
+            for arm, value, count in zip(arms, values, counts):
+                self.logger.record(f"road/value/{arm:g}", value)
+                self.logger.record(f"road/count/{arm:g}", count)
+        if self.verbose >= 1:
+            print(f"step {self.model.num_timesteps}: reward {reward:.4g}, next offline fraction {self.mixing_ratio:g}")
+
+    # --- state ---------------------------------------------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, Any]:
+        """:return: the callback's and its strategy's whole state, as JSON-friendly Python objects."""
+        return {
+            "strategy": self.strategy.state_dict(),
+            "history": [list(item) for item in self.history],
+            "mixing_ratio": self.mixing_ratio,
+            "episode_rewards": list(self._episode_rewards),
+            "interval_start": self._interval_start,
+            "reward": self.reward,
+            "update_every_episodes": self.update_every_episodes,
+            "update_every_steps": self.update_every_steps,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """
+        Restore a state made by :meth:`state_dict`; the next ``learn()`` then goes on as the saved run would.
+
+        :param state: the state
+        """
+        for key in ("update_every_episodes", "update_every_steps"):
+            if state[key] != getattr(self, key):
+                raise ValueError(
+                    f"The saved state has {key}={state[key]}, this callback {key}={getattr(self, key)}; build the callback "
+                    "with the saved run's arguments"
+                )
+        self.strategy.load_state_dict(state["strategy"])
+        self.history = [(int(step), float(m), float(reward)) for step, m, reward in state["history"]]
+        self.mixing_ratio = state["mixing_ratio"]
+        self._episode_rewards = [float(r) for r in state["episode_rewards"]]
+        self._interval_start = state["interval_start"]
+        if state["reward"] is not None:
+            self.reward = state["reward"]
+
+    def save_mixing_state(self, path: str | os.PathLike) -> None:
+        """
+        Write :meth:`state_dict` to a JSON file.
+
+        :param path: the file
+        """
+        with open(path, "w") as file_handler:
+            json.dump(self.state_dict(), file_handler)
+
+    def load_mixing_state(self, path: str | os.PathLike) -> None:
+        """
+        Read a file written by :meth:`save_mixing_state`.
+
+        :param path: the file
+        """
+        with open(path) as file_handler:
+            self.load_state_dict(json.load(file_handler))
+
+
+class ROADCallback(MixingCallback):
+    """
+    ROAD with the paper's defaults: a :class:`MixingCallback` driven by :class:`sb3_road.mixing.UCB`
+    over the arms 0.1, ..., 0.5 with ``c = 1`` (section 5.1).
+
+    :param arms: the candidate fractions
+    :param c: UCB's exploration parameter
+    :param bonus: ``"paper"`` (Eq. 3) or ``"ucb1"``
+    :param seed: seed of the bandit's RNG (first pick, tie breaks)
+    :param kwargs: the other arguments of :class:`MixingCallback` (``update_every_episodes``, ``reward``, ...)
+    """
+
+    def __init__(
+        self,
+        arms: tuple[float, ...] = PAPER_ARMS,
+        c: float = 1.0,
+        bonus: str = "paper",
+        seed: int | None = None,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(UCB(arms=arms, c=c, bonus=bonus, seed=seed), **kwargs)
