@@ -191,7 +191,7 @@ def test_decreasing_reads_progress():
     callback = MixingCallback(Decreasing())
     model.learn(5 * EPISODE, callback=callback)
     total = 5 * EPISODE
-    chosen = [m for _, m, _ in callback.history][1:] + [callback.mixing_ratio]
+    chosen = [*[m for _, m, _ in callback.history][1:], callback.mixing_ratio]
     expected = [max(0.5 * (1 - step / total), 0.1) for step, _, _ in callback.history]
     assert chosen == pytest.approx(expected)
     assert callback.history[0][1] == 0.5  # at t = 0
@@ -209,8 +209,9 @@ def test_logger_records(tmp_path):
         f"road/{kind}/{arm}" for kind in ("value", "count") for arm in (0.1, 0.5)
     ]:
         assert key in rows[0], key
-    assert [float(row["road/mixing_ratio"]) for row in rows] == [m for _, m, _ in callback.history][1:] + [
-        callback.mixing_ratio
+    assert [float(row["road/mixing_ratio"]) for row in rows] == [
+        *[m for _, m, _ in callback.history][1:],
+        callback.mixing_ratio,
     ]
     assert [float(row["road/reward"]) for row in rows] == pytest.approx([r for _, _, r in callback.history])
     assert sum(float(rows[-1][f"road/count/{arm}"]) for arm in (0.1, 0.2, 0.3, 0.4, 0.5)) == 4

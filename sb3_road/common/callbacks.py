@@ -180,7 +180,7 @@ class MixingCallback(BaseCallback):
         if arms is not None:
             values, counts = self.strategy.arm_values(), self.strategy.arm_counts()
             assert values is not None and counts is not None
-            for arm, value, count in zip(arms, values, counts):
+            for arm, value, count in zip(arms, values, counts, strict=True):
                 self.logger.record(f"road/value/{arm:g}", value)
                 self.logger.record(f"road/count/{arm:g}", count)
         if self.verbose >= 1:
