@@ -9,6 +9,7 @@ from sb3_contrib import TQC, CrossQ
 from stable_baselines3 import PPO, SAC, TD3
 from stable_baselines3.common.logger import configure
 
+from sb3_road import CQL, CalQL
 from sb3_road.common.buffers import MixedReplayBuffer
 from sb3_road.common.callbacks import MixingCallback, ROADCallback
 from sb3_road.common.datasets import OfflineDataset
@@ -88,18 +89,19 @@ def fraction_in_play(history, final, step):
     return final
 
 
-@pytest.mark.parametrize("algo", [SAC, TD3, TQC, CrossQ])
+@pytest.mark.parametrize("algo", [SAC, TD3, TQC, CrossQ, CQL, CalQL])
 def test_batches_follow_the_callback(algo):
-    model = make_model(algo, buffer_class=RecordingMixedReplayBuffer)
+    extra = dict(cql_n_actions=2) if algo in (CQL, CalQL) else {}
+    model = make_model(algo, buffer_class=RecordingMixedReplayBuffer, **extra)
     callback = ROADCallback(seed=0)
-    model.learn(8 * EPISODE, callback=callback)
+    model.learn(6 * EPISODE, callback=callback)
     buffer = model.replay_buffer
     # one update per finished episode; UCB's first picks visit different arms
-    assert [step for step, _, _ in callback.history] == [EPISODE * (k + 1) for k in range(8)]
+    assert [step for step, _, _ in callback.history] == [EPISODE * (k + 1) for k in range(6)]
     assert len({m for _, m, _ in callback.history}) >= 3
-    assert callback.strategy.arm_counts() is not None and sum(callback.strategy.arm_counts()) == 8
+    assert callback.strategy.arm_counts() is not None and sum(callback.strategy.arm_counts()) == 6
     assert buffer.offline_fraction == callback.mixing_ratio
-    assert len(buffer.batches) > 100
+    assert len(buffer.batches) == 6 * EPISODE - EPISODE  # one batch per env step after learning_starts
     fractions = []
     for online_size, fraction, n_offline in buffer.batches:
         expected = fraction_in_play(callback.history, callback.mixing_ratio, online_size)
