@@ -309,10 +309,10 @@ class _ArmStrategy(MixingStrategy):
     def _record(self, arm: int, reward: float) -> None:
         """Hook for the statistics of a variant (discounted, windowed, delayed)."""
 
-    def _choose_among(self, candidates: np.ndarray) -> int:
+    def _choose_among(self, candidates: list[int]) -> int:
         if len(candidates) == 1:
-            return int(candidates[0])
-        return int(self.rng.choice(candidates))
+            return candidates[0]
+        return candidates[int(self.rng.integers(len(candidates)))]
 
     def state_dict(self) -> dict[str, Any]:
         state = super().state_dict()
@@ -390,26 +390,30 @@ class UCB(_ArmStrategy):
         """:return: (value estimate, effective count) of each arm, the inputs of the index."""
         return self.values, self.counts.astype(np.float64)
 
-    def ucb_values(self) -> np.ndarray:
-        """:return: the index of each arm (``inf`` for an arm without data)."""
-        means, counts = self._statistics()
-        total = counts.sum()
-        index = np.full(len(self._arms), np.inf)
-        seen = counts > 0
+    def _index(self) -> list[float]:
+        # plain Python: a handful of arms, called once per update, where numpy's per-call cost dominates
+        means, counts = (values.tolist() for values in self._statistics())
+        total = sum(counts)
         if self.bonus == "paper":
             numerator = self.c * total
         else:
             numerator = self.c * math.log(total) if total > 1 else 0.0
-        index[seen] = means[seen] + np.sqrt(numerator / counts[seen])
-        return index
+        return [
+            mean + math.sqrt(numerator / count) if count > 0 else math.inf for mean, count in zip(means, counts, strict=True)
+        ]
+
+    def ucb_values(self) -> np.ndarray:
+        """:return: the index of each arm (``inf`` for an arm without data)."""
+        return np.array(self._index())
 
     def _pick(self) -> int:
-        index = self.ucb_values()
-        best = index.max()
-        if np.isinf(best):
-            candidates = np.flatnonzero(np.isinf(index))
+        index = self._index()
+        best = max(index)
+        if best == math.inf:
+            candidates = [i for i, value in enumerate(index) if value == math.inf]
         else:
-            candidates = np.flatnonzero(index >= best - 1e-12 * max(1.0, abs(best)))
+            tolerance = 1e-12 * max(1.0, abs(best))
+            candidates = [i for i, value in enumerate(index) if value >= best - tolerance]
         return self._choose_among(candidates)
 
     def __repr__(self) -> str:

@@ -155,10 +155,11 @@ class MixingCallback(BaseCallback):
     # --- at the end of an interval: update ----------------------------------------------------------------------
 
     def _interval_reward(self) -> float:
-        rewards = np.asarray(self._episode_rewards, dtype=np.float64)
+        reward = sum(self._episode_rewards) / len(self._episode_rewards)  # Eq. 1
         if self.reward == "normalized_return":
-            rewards = np.asarray(self._buffer.dataset.normalized_score(rewards), dtype=np.float64)
-        return float(rewards.mean())  # Eq. 1
+            # the normalisation is affine: the mean of normalised returns is the normalised mean
+            reward = float(self._buffer.dataset.normalized_score(reward))
+        return reward
 
     def _end_interval(self) -> None:
         step = int(self.model.num_timesteps)

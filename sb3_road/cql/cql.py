@@ -307,7 +307,9 @@ class CQL(SAC):
                 scored = th.empty((batch_size, 1 + 3 * n, mean.shape[1]), device=self.device)
                 scored[:, 0] = replay_data.actions
                 scored[:, 1 : 1 + n].uniform_(-1.0, 1.0)
-                _, log_pi_current = self.actor.sample_from_params(mean.detach(), log_std.detach(), n, out=scored[:, 1 + n : 1 + 2 * n])
+                _, log_pi_current = self.actor.sample_from_params(
+                    mean.detach(), log_std.detach(), n, out=scored[:, 1 + n : 1 + 2 * n]
+                )
                 _, log_pi_next = self.actor.sample_from_params(next_mean, next_log_std, n, out=scored[:, 1 + 2 * n :])
 
             q_values = self.critic.q_values(obs, scored)

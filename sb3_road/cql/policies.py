@@ -131,7 +131,9 @@ class EnsembleCritic(BaseModel):
         share_features_extractor: bool = False,
         orthogonal_init: bool = False,
     ):
-        super().__init__(observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images)
+        super().__init__(
+            observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images
+        )
         if len(net_arch) == 0:
             raise ValueError("EnsembleCritic needs at least one hidden layer in net_arch['qf'].")
         action_dim = get_action_dim(self.action_space)
