@@ -3,9 +3,12 @@ Overhead of the mixing callback per environment step, as a fraction of the onlin
 
 Two measures, each the median over ``--repeats`` runs of SAC on Pendulum-v1 with a MixedReplayBuffer:
 
-1. hooks: the time spent inside the callback's hooks (``on_training_start``, ``on_step``, and the strategy
-   updates they trigger), timed with ``perf_counter_ns`` around each call, divided by the wall time of
-   ``learn()`` of the same run. Precise; it includes the timer's own cost, so it overstates a little.
+1. hooks: the time spent inside the callback's hooks (``on_training_start``, ``on_step``, ``on_rollout_*``,
+   and the strategy updates they trigger), timed with ``perf_counter_ns`` around each call, divided by the
+   wall time of ``learn()`` of the same run. Without a callback SB3 still calls the same hooks on a
+   ``ConvertCallback(None)``; the baseline run passes that callback explicitly and times it the same way,
+   and "net" is the difference, the cost that adding the callback brings. Gross includes the timer's own cost
+   and SB3's base-class hook calls, so it overstates.
 2. A/B: ``learn()`` with ``ROADCallback`` against ``learn()`` without a callback, same seeds. It includes
    everything but is at the mercy of timing noise, which on a shared machine is larger than the effect.
 
@@ -26,6 +29,7 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback, ConvertCallback
 
 from sb3_road.common.buffers import MixedReplayBuffer
 from sb3_road.common.callbacks import ROADCallback
@@ -60,8 +64,8 @@ def make_model(dataset: OfflineDataset, episode_steps: int, learning_starts: int
     )
 
 
-def timed_callback(seed: int) -> tuple[ROADCallback, list[int]]:
-    callback = ROADCallback(seed=seed)
+def timed(callback: BaseCallback) -> list[int]:
+    """Wrap the hooks SB3 calls with a timer; the returned one-element list accumulates nanoseconds."""
     spent = [0]
     for name in ("on_training_start", "on_step", "on_rollout_start", "on_rollout_end", "on_training_end"):
         method = getattr(callback, name)
@@ -73,27 +77,33 @@ def timed_callback(seed: int) -> tuple[ROADCallback, list[int]]:
             return result
 
         setattr(callback, name, wrapper)
-    return callback, spent
+    return spent
 
 
 def run(steps: int, episode_steps: int, train: bool, repeats: int) -> dict:
     dataset = random_dataset(10_000, seed=0)
     learning_starts = 100 if train else steps + 1
-    hook_fractions, with_times, without_times, updates = [], [], [], []
+    hook_fractions, base_fractions, net_fractions, with_times, without_times, updates = [], [], [], [], [], []
     for repeat in range(repeats):
         # interleave with / without to spread drifts of the machine over both
         model = make_model(dataset, episode_steps, learning_starts, seed=repeat)
+        base_callback = ConvertCallback(None)  # what SB3 builds when learn() gets no callback
+        base_spent = timed(base_callback)
         start = time.perf_counter()
-        model.learn(steps)
-        without_times.append(time.perf_counter() - start)
+        model.learn(steps, callback=base_callback)
+        elapsed_without = time.perf_counter() - start
+        without_times.append(elapsed_without)
+        base_fractions.append(base_spent[0] * 1e-9 / elapsed_without)
 
         model = make_model(dataset, episode_steps, learning_starts, seed=repeat)
-        callback, spent = timed_callback(seed=repeat)
+        callback = ROADCallback(seed=repeat)
+        spent = timed(callback)
         start = time.perf_counter()
         model.learn(steps, callback=callback)
         elapsed = time.perf_counter() - start
         with_times.append(elapsed)
         hook_fractions.append(spent[0] * 1e-9 / elapsed)
+        net_fractions.append(spent[0] * 1e-9 / elapsed - base_fractions[-1])
         updates.append(len(callback.history))
     median_with, median_without = statistics.median(with_times), statistics.median(without_times)
     return {
@@ -106,7 +116,11 @@ def run(steps: int, episode_steps: int, train: bool, repeats: int) -> dict:
         "loop_us_per_step_with_callback": 1e6 * median_with / steps,
         "hooks_fraction_median": statistics.median(hook_fractions),
         "hooks_fraction_max": max(hook_fractions),
-        "hooks_us_per_step_median": 1e6 * statistics.median(f * t for f, t in zip(hook_fractions, with_times, strict=True))
+        "baseline_hooks_fraction_median": statistics.median(base_fractions),
+        "net_fraction_median": statistics.median(net_fractions),
+        "net_fraction_max": max(net_fractions),
+        "hooks_us_per_step_median": 1e6
+        * statistics.median(f * t for f, t in zip(hook_fractions, with_times, strict=True))
         / steps,
         "ab_fraction": (median_with - median_without) / median_without,
     }
@@ -129,7 +143,9 @@ def main() -> None:
                 f"{'full loop' if train else 'collection only':>15} | episodes of {episode_steps:3d} steps | "
                 f"loop {result['loop_us_per_step_without_callback']:8.1f} us/step | "
                 f"hooks {result['hooks_us_per_step_median']:5.2f} us/step = {100 * result['hooks_fraction_median']:.3f}% "
-                f"(max {100 * result['hooks_fraction_max']:.3f}%) | A/B {100 * result['ab_fraction']:+.2f}%",
+                f"(SB3's empty callback {100 * result['baseline_hooks_fraction_median']:.3f}%, "
+                f"net {100 * result['net_fraction_median']:.3f}%, max {100 * result['net_fraction_max']:.3f}%) | "
+                f"A/B {100 * result['ab_fraction']:+.2f}%",
                 flush=True,
             )
     machine = {"python": platform.python_version(), "torch": th.__version__, "cpu": platform.processor() or platform.machine()}

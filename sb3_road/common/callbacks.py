@@ -72,12 +72,17 @@ class MixingCallback(BaseCallback):
         self.strategy = strategy
         self.update_every_episodes = None if update_every_episodes is None else int(update_every_episodes)
         self.update_every_steps = None if update_every_steps is None else int(update_every_steps)
+        self.requested_reward = reward
+        #: the reward in use, resolved from ``reward`` when learn() starts
         self.reward = reward
         #: one ``(step, m, reward)`` per update
         self.history: list[tuple[int, float, float]] = []
         #: the fraction in play
         self.mixing_ratio: float | None = None
         self._episode_rewards: list[float] = []
+        self._one_env = True
+        arms = strategy.arms or ()
+        self._arm_keys = [(f"road/value/{arm:g}", f"road/count/{arm:g}") for arm in arms]
         self._interval_start = -1  # env step at which the interval began; -1 before the first learn()
 
     # --- wiring -------------------------------------------------------------------------------------------------
@@ -95,6 +100,7 @@ class MixingCallback(BaseCallback):
                 "use mode='mixed' with a MixingCallback, or no callback for the Buffer baseline"
             )
         has_refs = bool(buffer.dataset.has_reference_scores)
+        self.reward = self.requested_reward
         if self.reward is None:
             self.reward = "normalized_return" if has_refs else "return"
         elif self.reward == "normalized_return" and not has_refs:
@@ -116,6 +122,7 @@ class MixingCallback(BaseCallback):
         # a restored one returns the choice it had made before it was saved
         self._set_fraction(self.strategy.choose(self._progress()))
         self.logger.record("road/mixing_ratio", self.mixing_ratio)
+        self._one_env = self.training_env.num_envs == 1
         num_timesteps = int(self.model.num_timesteps)
         if self._interval_start < 0 or self._interval_start > num_timesteps:
             self._interval_start = num_timesteps
@@ -124,7 +131,8 @@ class MixingCallback(BaseCallback):
 
     def _on_step(self) -> bool:
         dones = self.locals["dones"]
-        if dones.any():
+        # with one env, indexing costs ~20x less than ndarray.any(), which dominated the per-step cost
+        if dones[0] if self._one_env else dones.any():
             self._collect(dones)
             if self.update_every_episodes is not None and len(self._episode_rewards) >= self.update_every_episodes:
                 self._end_interval()
@@ -177,13 +185,12 @@ class MixingCallback(BaseCallback):
     def _log(self, reward: float) -> None:
         self.logger.record("road/mixing_ratio", self.mixing_ratio)
         self.logger.record("road/reward", reward)
-        arms = self.strategy.arms
-        if arms is not None:
+        if self._arm_keys:
             values, counts = self.strategy.arm_values(), self.strategy.arm_counts()
             assert values is not None and counts is not None
-            for arm, value, count in zip(arms, values, counts, strict=True):
-                self.logger.record(f"road/value/{arm:g}", value)
-                self.logger.record(f"road/count/{arm:g}", count)
+            for (value_key, count_key), value, count in zip(self._arm_keys, values, counts, strict=True):
+                self.logger.record(value_key, value)
+                self.logger.record(count_key, count)
         if self.verbose >= 1:
             print(f"step {self.model.num_timesteps}: reward {reward:.4g}, next offline fraction {self.mixing_ratio:g}")
 
@@ -219,8 +226,6 @@ class MixingCallback(BaseCallback):
         self.mixing_ratio = state["mixing_ratio"]
         self._episode_rewards = [float(r) for r in state["episode_rewards"]]
         self._interval_start = state["interval_start"]
-        if state["reward"] is not None:
-            self.reward = state["reward"]
 
     def save_mixing_state(self, path: str | os.PathLike) -> None:
         """
