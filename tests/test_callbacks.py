@@ -175,6 +175,7 @@ def test_success_reward():
         replay_buffer_class=MixedReplayBuffer,
         replay_buffer_kwargs=dict(dataset=random_dataset()),
         learning_starts=EPISODE,
+        batch_size=32,
         policy_kwargs=dict(net_arch=[32, 32]),
         seed=0,
     )
