@@ -353,8 +353,8 @@ class Uniform(_ArmStrategy):
 
 class UCB(_ArmStrategy):
     """
-    ROAD's bandit: Adaptive Offline Data Replay in Offline-to-Online Reinforcement Learning, section 4.1,
-    Eq. 1-3 and Algorithm 1 (https://openreview.net/forum?id=ROAD, no reference implementation published).
+    ROAD's bandit: "Adaptive Offline Data Replay in Offline-to-Online Reinforcement Learning", section 4.1,
+    Eq. 1-3 and Algorithm 1. It follows the printed text, with the two fixes below.
 
     After an update of the arm in play (Eq. 2: ``N[m] += 1``, ``R[m] += (r - R[m]) / N[m]``), the next arm is
 
