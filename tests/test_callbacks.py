@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from sb3_contrib import TQC, CrossQ
 from stable_baselines3 import PPO, SAC, TD3
+from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 
 from sb3_road import CQL, CalQL
@@ -144,6 +145,26 @@ def test_update_every_steps():
     returns = [info["r"] for info in model.ep_info_buffer]  # episodes end at 20, 40, 60, 80
     assert [step for step, _, _ in callback.history] == [30, 60, 90]
     assert [r for _, _, r in callback.history] == pytest.approx([returns[0], np.mean(returns[1:3]), returns[3]])
+
+
+def test_several_envs():
+    model = SAC(
+        "MlpPolicy",
+        make_vec_env(short_pendulum, n_envs=2),
+        replay_buffer_class=MixedReplayBuffer,
+        replay_buffer_kwargs=dict(dataset=random_dataset()),
+        learning_starts=2 * EPISODE,
+        batch_size=32,
+        policy_kwargs=dict(net_arch=[32, 32]),
+        seed=0,
+    )
+    callback = ROADCallback(seed=0, update_every_episodes=2)
+    model.learn(6 * EPISODE, callback=callback)
+    # both envs end their episodes at the same step: one update per pair, over 2 env steps per step
+    returns = [info["r"] for info in model.ep_info_buffer]
+    assert [step for step, _, _ in callback.history] == [2 * EPISODE, 4 * EPISODE, 6 * EPISODE]
+    assert [r for _, _, r in callback.history] == pytest.approx(np.mean(np.reshape(returns, (3, 2)), axis=1))
+    assert model.replay_buffer.offline_fraction == callback.mixing_ratio
 
 
 def test_no_finished_episode_means_no_update():
