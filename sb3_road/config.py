@@ -1,0 +1,514 @@
+"""
+One configuration path from a run description to a model.
+
+The CLI (``sb3-road train``), the YAML files (``zoo_configs/*.yml``, also in rl-zoo3's format) and the Python API
+all go through :func:`build_model`. A configuration is a flat dictionary: the run keys of :data:`RUN_DEFAULTS`
+(environment, dataset, mixing strategy, number of steps, evaluation, ...) plus any constructor argument of the
+chosen algorithm (``learning_rate``, ``cql_min_q_weight``, ``policy_kwargs``, ...).
+"""
+
+import ast
+import copy
+import difflib
+import importlib
+import inspect
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import yaml
+
+#: The algorithms a configuration may name: name -> (module, class).
+ALGORITHMS: dict[str, tuple[str, str]] = {
+    "calql": ("sb3_road", "CalQL"),
+    "cql": ("sb3_road", "CQL"),
+    "sac": ("stable_baselines3", "SAC"),
+    "td3": ("stable_baselines3", "TD3"),
+    "tqc": ("sb3_contrib", "TQC"),
+}
+
+#: Algorithms that pre-train offline inside ``learn()`` (their constructor takes ``offline_steps``).
+OFFLINE_ALGORITHMS = ("calql", "cql")
+
+#: Run keys (everything that is not a constructor argument of the algorithm) and their defaults.
+RUN_DEFAULTS: dict[str, Any] = {
+    "env": None,  # environment id (``sb3_road.envs`` is imported first, so its ids are known)
+    "algo": "calql",
+    "dataset": None,  # Minari id, Minari folder, ``.npz`` path or OfflineDataset
+    "mixing": "road",  # mixing spec, see ``sb3_road.mixing.parse_mixing_spec``
+    "mixing_kwargs": {},  # extra arguments of the MixingCallback (update_every_episodes, reward, ...)
+    "offline_fraction": 0.5,  # initial offline fraction m of the buffer (before the strategy's first choice)
+    "offline_steps": 0,  # gradient steps of offline pre-training
+    "online_steps": 10_000,  # environment steps of online fine-tuning
+    "seed": 0,
+    "device": "auto",
+    "eval_every": 5_000,  # environment steps between two evaluations (0: only at the end of each phase)
+    "eval_episodes": 10,
+    "checkpoint_every": 0,  # environment steps between two checkpoints in checkpoints/ (0: none)
+    "env_kwargs": {},
+    "policy": "MlpPolicy",
+}
+
+#: Keys of rl-zoo3's format that are translated into run keys (rl-zoo3 name -> ours).
+ZOO_ALIASES = {"n_timesteps": "online_steps"}
+#: Keys of rl-zoo3's format that rl-zoo3 consumes itself and that a plain run ignores.
+ZOO_IGNORED = ("n_envs", "normalize", "frame_stack", "env_wrapper", "vec_env_wrapper", "monitor_kwargs", "callback")
+
+#: Arguments the run sets itself and that a configuration may not give.
+RESERVED = ("env", "seed", "device", "verbose", "tensorboard_log", "_init_setup_model")
+
+
+@dataclass
+class BuildInfo:
+    """
+    What :func:`build_model` made besides the model.
+
+    :param config: the fully resolved configuration (JSON/YAML-safe values only)
+    :param algorithm_kwargs: the keyword arguments given to the algorithm's constructor
+    :param dataset: the offline dataset (``OfflineDataset``) or None
+    :param strategy: the mixing strategy object, or None (``buffer`` mode, or no MixedReplayBuffer)
+    :param make_env: a function that makes a fresh environment for evaluation
+    """
+
+    config: dict[str, Any]
+    algorithm_kwargs: dict[str, Any]
+    dataset: Any = None
+    strategy: Any = None
+    make_env: Any = None
+    extras: dict[str, Any] = field(default_factory=dict)
+
+
+def algorithm_class(name: str) -> type:
+    """
+    :param name: one of :data:`ALGORITHMS`
+    :return: the algorithm class
+    """
+    key = str(name).lower()
+    if key not in ALGORITHMS:
+        raise ValueError(f"Unknown algorithm {name!r}{_suggest(key, ALGORITHMS)}; known: {', '.join(ALGORITHMS)}.")
+    module, cls = ALGORITHMS[key]
+    try:
+        return getattr(importlib.import_module(module), cls)
+    except ImportError as error:  # pragma: no cover - depends on the install
+        raise ValueError(f"Algorithm {name!r} needs the package {module!r}: pip install 'sb3_road[extra]' ({error}).") from error
+
+
+def algorithm_arguments(cls: type) -> set[str]:
+    """
+    :param cls: an SB3 algorithm class
+    :return: the names of its constructor arguments (over the class hierarchy)
+    """
+    names: set[str] = set()
+    for klass in cls.__mro__:
+        init = klass.__dict__.get("__init__")
+        if init is None:
+            continue
+        for parameter in inspect.signature(init).parameters.values():
+            if parameter.kind in (parameter.VAR_POSITIONAL, parameter.VAR_KEYWORD) or parameter.name == "self":
+                continue
+            names.add(parameter.name)
+        if klass.__name__ == "BaseAlgorithm":
+            break
+    return names - set(RESERVED)
+
+
+def _suggest(key: str, known) -> str:
+    matches = difflib.get_close_matches(str(key), [str(k) for k in known], n=1, cutoff=0.5)
+    return f" (did you mean {matches[0]!r}?)" if matches else ""
+
+
+# ---------------------------------------------------------------------------------------------- reading configs
+def parse_value(text: str) -> Any:
+    """
+    Parse a command-line value (``-p key=value``) with YAML rules, also reading ``1e-4`` as a float.
+
+    :param text: the value as typed
+    :return: the Python value
+    """
+    try:
+        value = yaml.safe_load(text)
+    except yaml.YAMLError as error:
+        raise ValueError(f"Cannot parse the value {text!r}: {error}") from error
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
+
+
+def parse_overrides(items: list[str] | None) -> dict[str, Any]:
+    """
+    :param items: ``key=value`` strings
+    :return: the dictionary they describe
+    """
+    overrides: dict[str, Any] = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ValueError(f"-p expects key=value, got {item!r} (e.g. -p learning_rate=3e-4).")
+        key, value = item.split("=", 1)
+        overrides[key.strip()] = parse_value(value.strip())
+    return overrides
+
+
+def _restricted_eval(text: str, key: str) -> Any:
+    """Evaluate rl-zoo3's string values such as ``"dict(net_arch=[256, 256])"`` without builtins."""
+    import torch as th
+
+    names = {"dict": dict, "list": list, "tuple": tuple, "float": float, "int": int, "nn": th.nn, "th": th}
+    names["MixedReplayBuffer"] = "MixedReplayBuffer"
+    try:
+        tree = ast.parse(text, mode="eval")
+    except SyntaxError as error:
+        raise ValueError(f"Cannot parse {key}={text!r}: {error.msg}") from error
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and node.attr.startswith("_"):
+            raise ValueError(f"{key}={text!r}: private attributes are not allowed")
+    try:
+        return eval(compile(tree, "<config>", "eval"), {"__builtins__": {}}, names)
+    except Exception as error:
+        raise ValueError(f"Cannot evaluate {key}={text!r}: {error}") from error
+
+
+def load_config_file(path: str | os.PathLike, env_id: str | None = None) -> dict[str, Any]:
+    """
+    Read a YAML run configuration. Two layouts are accepted:
+
+    - a flat run configuration (``env: ...``, ``algo: ...``, hyper-parameters), as ``sb3-road train`` writes
+      into ``config.yml``;
+    - rl-zoo3's layout, where the top-level keys are environment ids; ``env_id`` picks the entry
+      (or the only one, or ``default``).
+
+    :param path: the YAML file
+    :param env_id: the environment to pick from an rl-zoo3 file
+    :return: a flat configuration (not yet resolved)
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"Config file {path!r} does not exist.")
+    try:
+        with open(path) as file:
+            content = yaml.safe_load(file)
+    except yaml.YAMLError as error:
+        first_line = str(error).splitlines()[0] if str(error) else type(error).__name__
+        mark = getattr(error, "problem_mark", None)
+        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
+        raise ValueError(f"Config file {path!r} does not parse as YAML{where}: {first_line}") from error
+    if content is None:
+        content = {}
+    if not isinstance(content, dict):
+        raise ValueError(f"Config file {path!r} must hold a mapping of keys to values, not a {type(content).__name__}.")
+    if _is_zoo_layout(content):
+        entries = {k: v for k, v in content.items()}
+        if env_id is not None and env_id in entries:
+            config = dict(entries[env_id])
+            config["env"] = env_id
+        elif env_id is not None and "default" in entries:
+            config = dict(entries["default"])
+            config["env"] = env_id
+        elif env_id is None and len(entries) == 1:
+            env_id, config = next(iter(entries.items()))
+            config = dict(config)
+            config["env"] = env_id
+        elif env_id is None:
+            raise ValueError(
+                f"Config file {path!r} holds several environments ({', '.join(map(str, entries))}); pick one with --env."
+            )
+        else:
+            raise ValueError(
+                f"Config file {path!r} has no entry for {env_id!r}{_suggest(env_id, entries)}; "
+                f"it has: {', '.join(map(str, entries))}."
+            )
+        return config
+    return dict(content)
+
+
+def _is_zoo_layout(content: dict[str, Any]) -> bool:
+    """rl-zoo3's layout: every value is a mapping and no key is a known run key."""
+    return bool(content) and all(isinstance(v, dict) for v in content.values()) and not (set(content) & set(RUN_DEFAULTS))
+
+
+def normalize_config(config: dict[str, Any]) -> dict[str, Any]:
+    """
+    Translate rl-zoo3 keys into run keys, evaluate rl-zoo3's string values, fill in the defaults and check every key.
+
+    :param config: a flat configuration
+    :return: the resolved configuration (a new dict)
+    """
+    config = copy.deepcopy(dict(config))
+    for zoo_key, key in ZOO_ALIASES.items():
+        if zoo_key in config:
+            if key in config and config[key] != config[zoo_key]:
+                raise ValueError(f"Both {zoo_key!r} and {key!r} are given ({config[zoo_key]} and {config[key]}); keep one.")
+            config[key] = config.pop(zoo_key)
+    for key in ZOO_IGNORED:
+        config.pop(key, None)
+    for key in ("policy_kwargs", "replay_buffer_kwargs", "env_kwargs", "mixing_kwargs"):
+        if isinstance(config.get(key), str):
+            config[key] = _restricted_eval(config[key], key)
+    buffer_class = config.pop("replay_buffer_class", None)
+    if buffer_class is not None and getattr(buffer_class, "__name__", buffer_class) != "MixedReplayBuffer":
+        raise ValueError(f"replay_buffer_class must be MixedReplayBuffer (the offline data lives there), not {buffer_class!r}.")
+    buffer_kwargs = dict(config.pop("replay_buffer_kwargs", None) or {})
+    for buffer_key, key in (("dataset", "dataset"), ("offline_fraction", "offline_fraction")):
+        if buffer_key in buffer_kwargs:
+            value = buffer_kwargs.pop(buffer_key)
+            if key in config and config[key] != value:
+                raise ValueError(f"{key!r} is given twice, as {config[key]!r} and in replay_buffer_kwargs as {value!r}.")
+            config[key] = value
+    if buffer_kwargs.get("mode") == "buffer":
+        buffer_kwargs.pop("mode")
+        config.setdefault("mixing", "buffer")
+    if buffer_kwargs:
+        config["replay_buffer_kwargs"] = buffer_kwargs
+
+    for key, default in RUN_DEFAULTS.items():
+        config.setdefault(key, copy.deepcopy(default))
+    config["algo"] = str(config["algo"]).lower()
+    cls = algorithm_class(config["algo"])
+    allowed = set(RUN_DEFAULTS) | algorithm_arguments(cls) | {"replay_buffer_kwargs"}
+    for key in config:
+        if key in RESERVED and key not in RUN_DEFAULTS:
+            raise ValueError(f"The key {key!r} is set by the run itself; remove it from the configuration.")
+        if key not in allowed:
+            raise ValueError(
+                f"Unknown configuration key {key!r}{_suggest(key, allowed)} for algorithm {config['algo']!r}."
+            )
+    for key in ("offline_steps", "online_steps", "eval_every", "eval_episodes", "checkpoint_every", "seed"):
+        value = config[key]
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 0:
+            raise ValueError(f"{key!r} must be a non-negative integer, got {config[key]!r}.")
+        config[key] = int(value)
+    if config["eval_episodes"] < 1:
+        raise ValueError(f"'eval_episodes' must be at least 1, got {config['eval_episodes']}.")
+    if config["algo"] not in OFFLINE_ALGORITHMS and config["offline_steps"] > 0:
+        raise ValueError(
+            f"offline_steps={config['offline_steps']} needs an offline algorithm ({', '.join(OFFLINE_ALGORITHMS)}); "
+            f"{config['algo']!r} only fine-tunes online with mixed replay: set offline_steps=0."
+        )
+    if config["device"] not in ("cpu", "cuda", "auto") and not str(config["device"]).startswith("cuda:"):
+        raise ValueError(f"device must be cpu, cuda or auto, not {config['device']!r}.")
+    if config["env"] is None:
+        raise ValueError("No environment given: set 'env' in the config or pass --env ID.")
+    return config
+
+
+def resolve_config(
+    config: "dict[str, Any] | str | os.PathLike | None" = None,
+    overrides: dict[str, Any] | None = None,
+    env_id: str | None = None,
+) -> dict[str, Any]:
+    """
+    Merge a config (dict or YAML path) with overrides and normalize it.
+
+    :param config: a dict, a YAML path or None
+    :param overrides: keys that replace the config's (CLI options, ``-p``)
+    :param env_id: environment id (picks the entry of an rl-zoo3 file, and sets ``env``)
+    :return: the resolved configuration
+    """
+    if config is None:
+        base: dict[str, Any] = {}
+    elif isinstance(config, dict):
+        base = copy.deepcopy(config)
+        if _is_zoo_layout(base):
+            if env_id is None and len(base) == 1:
+                env_id = next(iter(base))
+            if env_id not in base:
+                raise ValueError(f"No entry for environment {env_id!r}{_suggest(env_id, base)} in the config.")
+            base = dict(base[env_id])
+    else:
+        base = load_config_file(config, env_id)
+    if env_id is not None:
+        base["env"] = env_id
+    base.update(overrides or {})
+    return normalize_config(base)
+
+
+# ---------------------------------------------------------------------------------------------- building
+def make_env_factory(env_id: str, env_kwargs: dict[str, Any] | None = None):
+    """
+    :param env_id: a Gymnasium id (``sb3_road.envs`` is imported first)
+    :param env_kwargs: keyword arguments of ``gym.make``
+    :return: a function returning a new environment, with Dict observations flattened
+    """
+    import gymnasium as gym
+
+    try:
+        importlib.import_module("sb3_road.envs")
+    except ImportError:
+        pass
+    if env_id not in gym.envs.registry:
+        raise ValueError(f"Unknown environment {env_id!r}{_suggest(env_id, gym.envs.registry)}.")
+    kwargs = dict(env_kwargs or {})
+
+    def make_env() -> "gym.Env":
+        env = gym.make(env_id, **kwargs)
+        if isinstance(env.observation_space, gym.spaces.Dict):
+            env = gym.wrappers.FlattenObservation(env)
+        return env
+
+    return make_env
+
+
+def load_dataset(source: Any):
+    """
+    :param source: Minari id or folder, ``.npz`` path, or OfflineDataset
+    :return: the OfflineDataset
+    """
+    from sb3_road import OfflineDataset
+
+    if isinstance(source, OfflineDataset):
+        return source
+    if source is None:
+        raise ValueError("No dataset given: set 'dataset' (a Minari id, a Minari folder or an .npz file) or pass --dataset.")
+    try:
+        return OfflineDataset.load(source)
+    except ValueError:
+        raise
+    except Exception as error:
+        raise ValueError(f"Cannot read the dataset {source!r}: {type(error).__name__}: {error}") from error
+
+
+def mixing_from_spec(spec: str, seed: int | None = None) -> tuple[Any, str]:
+    """
+    Turn a mixing spec into a strategy and a buffer mode.
+
+    :param spec: e.g. ``road``, ``road:c=0.5``, ``fixed:0.3``, ``buffer``
+    :param seed: seed of the strategy's random generator
+    :return: ``(strategy or None, buffer mode)``; ``buffer`` has no strategy and mode ``"buffer"``
+    """
+    if not isinstance(spec, str) or not spec:
+        raise ValueError(f"The mixing spec must be a non-empty string such as 'road' or 'fixed:0.3', not {spec!r}.")
+    if spec.strip().lower() == "buffer":
+        return None, "buffer"
+    from sb3_road.mixing import parse_mixing_spec
+
+    try:
+        result = _call_with_optional_seed(parse_mixing_spec, spec, seed)
+    except ValueError:
+        raise
+    except (TypeError, KeyError) as error:
+        raise ValueError(f"Bad mixing spec {spec!r}: {error}") from error
+    if isinstance(result, tuple):
+        strategy, mode = result
+        return strategy, mode or "mixed"
+    if result is None:
+        return None, "buffer"
+    return result, "mixed"
+
+
+def _call_with_optional_seed(function, spec: str, seed: int | None):
+    try:
+        parameters = inspect.signature(function).parameters
+    except (TypeError, ValueError):  # pragma: no cover
+        parameters = {}
+    if seed is not None and "seed" in parameters:
+        return function(spec, seed=seed)
+    return function(spec)
+
+
+def build_model(
+    config: "dict[str, Any] | str | os.PathLike | None" = None,
+    overrides: dict[str, Any] | None = None,
+    env_id: str | None = None,
+    env: Any = None,
+    tensorboard_log: str | None = None,
+    verbose: int = 0,
+) -> tuple[Any, list[Any], BuildInfo]:
+    """
+    Build the model, its callbacks and the resolved configuration from a configuration.
+
+    :param config: a configuration dict, a YAML path (flat or rl-zoo3 layout) or None
+    :param overrides: keys that replace the configuration's
+    :param env_id: the environment id (overrides ``env`` of the config)
+    :param env: an environment instance to use instead of ``gym.make(env)``
+    :param tensorboard_log: TensorBoard folder of the model
+    :param verbose: verbosity of the model
+    :return: ``(model, callbacks, info)``; ``callbacks`` holds the mixing callback (if any), to pass to ``learn()``
+    """
+    from sb3_road import MixedReplayBuffer
+
+    resolved = resolve_config(config, overrides, env_id)
+    cls = algorithm_class(resolved["algo"])
+    make_env = make_env_factory(resolved["env"], resolved["env_kwargs"])
+    if env is None:
+        env = make_env()
+    dataset = load_dataset(resolved["dataset"])
+    observation_space = getattr(env, "observation_space", None)
+    action_space = getattr(env, "action_space", None)
+    try:
+        dataset.check_spaces(observation_space, action_space)
+    except ValueError as error:
+        raise ValueError(f"Dataset {resolved['dataset']!r} does not match environment {resolved['env']!r}: {error}") from error
+
+    strategy, mode = mixing_from_spec(resolved["mixing"], seed=resolved["seed"])
+    buffer_kwargs = dict(resolved.get("replay_buffer_kwargs") or {})
+    buffer_kwargs.update(dataset=dataset, offline_fraction=float(resolved["offline_fraction"]), mode=mode)
+
+    skip = set(RUN_DEFAULTS) | {"replay_buffer_kwargs"}
+    kwargs = {key: value for key, value in resolved.items() if key not in skip}
+    if resolved["algo"] in OFFLINE_ALGORITHMS:
+        kwargs["offline_steps"] = resolved["offline_steps"]
+    if "train_freq" in kwargs and isinstance(kwargs["train_freq"], list):
+        kwargs["train_freq"] = tuple(kwargs["train_freq"])
+    kwargs.update(replay_buffer_class=MixedReplayBuffer, replay_buffer_kwargs=buffer_kwargs)
+    try:
+        model = cls(
+            resolved["policy"],
+            env,
+            seed=resolved["seed"],
+            device=resolved["device"],
+            verbose=verbose,
+            tensorboard_log=tensorboard_log,
+            **kwargs,
+        )
+    except (TypeError, AssertionError) as error:
+        raise ValueError(f"Cannot build {cls.__name__} from the configuration: {error}") from error
+
+    callbacks = []
+    if strategy is not None:
+        callbacks.append(make_mixing_callback(strategy, resolved["mixing_kwargs"]))
+    resolved_out = _plain(resolved)
+    resolved_out["dataset"] = resolved["dataset"] if isinstance(resolved["dataset"], (str, os.PathLike)) else dataset.source
+    info = BuildInfo(
+        config=resolved_out,
+        algorithm_kwargs=kwargs,
+        dataset=dataset,
+        strategy=strategy,
+        make_env=make_env,
+    )
+    return model, callbacks, info
+
+
+def make_mixing_callback(strategy: Any, mixing_kwargs: dict[str, Any] | None = None):
+    """
+    :param strategy: a strategy of ``sb3_road.mixing``
+    :param mixing_kwargs: keyword arguments of ``MixingCallback``
+    :return: the callback that writes the strategy's choices into the buffer
+    """
+    from sb3_road.common.callbacks import MixingCallback
+
+    try:
+        return MixingCallback(strategy, **dict(mixing_kwargs or {}))
+    except TypeError as error:
+        raise ValueError(f"Bad mixing_kwargs {mixing_kwargs!r}: {error}") from error
+
+
+def _plain(value: Any) -> Any:
+    """A YAML-safe copy: tuples become lists, numpy scalars Python numbers, classes their names."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    if isinstance(value, type):
+        return f"{value.__module__}.{value.__qualname__}"
+    return repr(value)
