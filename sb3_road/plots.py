@@ -1,0 +1,513 @@
+"""
+The paper's figures from run folders (``sb3-road plot``).
+
+A run folder, as ``sb3-road train`` writes it, holds:
+
+- ``config.yml``: the fully resolved configuration (``env``, ``algo``, ``mixing``, ``seed``, ...);
+- ``progress.csv``: SB3's CSV logger (``time/total_timesteps``, ``eval/normalized_score``, ``road/mixing_ratio``, ...);
+- ``mixing_history.csv``: one row per choice of the mixing strategy, ``step,m,reward``;
+- ``model.zip`` and TensorBoard logs (not read here).
+
+Each figure also writes a CSV of the numbers behind it, next to the image (``FIG.csv`` for ``FIG.png``).
+matplotlib (and rliable, for ``aggregate``) are imported only here, inside the functions.
+"""
+
+import csv
+import glob
+import math
+import os
+import re
+import warnings
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import yaml
+
+PLOT_KINDS = ("curves", "mixing", "sensitivity", "aggregate")
+STEP_KEY = "time/total_timesteps"
+SCORE_KEY = "eval/normalized_score"
+
+
+@dataclass
+class Run:
+    """
+    One run folder, read back.
+
+    :param path: the folder
+    :param config: its ``config.yml``
+    :param progress: columns of ``progress.csv`` (name -> float array, NaN where a row has no value)
+    :param mixing_history: ``(steps, m, reward)`` arrays from ``mixing_history.csv`` (empty when absent)
+    """
+
+    path: str
+    config: dict[str, Any]
+    progress: dict[str, np.ndarray] = field(default_factory=dict)
+    mixing_history: tuple[np.ndarray, np.ndarray, np.ndarray] = field(
+        default_factory=lambda: (np.zeros(0), np.zeros(0), np.zeros(0))
+    )
+
+    @property
+    def task(self) -> str:
+        return str(self.config.get("env", "?"))
+
+    @property
+    def seed(self) -> Any:
+        return self.config.get("seed")
+
+    def method(self, with_algo: bool = False) -> str:
+        mixing = str(self.config.get("label") or self.config.get("mixing", "?"))
+        return f"{self.config.get('algo', '?')}/{mixing}" if with_algo else mixing
+
+    def scores(self) -> tuple[np.ndarray, np.ndarray]:
+        """:return: ``(steps, normalized scores)`` of the evaluations"""
+        if SCORE_KEY not in self.progress or STEP_KEY not in self.progress:
+            return np.zeros(0), np.zeros(0)
+        steps, scores = self.progress[STEP_KEY], self.progress[SCORE_KEY]
+        keep = ~np.isnan(scores) & ~np.isnan(steps)
+        steps, scores = steps[keep], scores[keep]
+        # A resumed run may log a step twice: keep the last value of each step.
+        _, last = np.unique(steps[::-1], return_index=True)
+        index = np.sort(len(steps) - 1 - last)
+        return steps[index], scores[index]
+
+    def final_score(self) -> float:
+        """:return: the last evaluation's normalized score (NaN without evaluations)"""
+        _, scores = self.scores()
+        return float(scores[-1]) if len(scores) else math.nan
+
+
+def is_run_dir(path: str) -> bool:
+    """:return: whether ``path`` is a run folder (it has ``config.yml`` and ``progress.csv``)"""
+    return os.path.isfile(os.path.join(path, "config.yml")) and os.path.isfile(os.path.join(path, "progress.csv"))
+
+
+def _read_csv_columns(path: str) -> dict[str, np.ndarray]:
+    with open(path, newline="") as file:
+        reader = csv.DictReader(file)
+        rows = list(reader)
+        names = reader.fieldnames or []
+    columns: dict[str, np.ndarray] = {}
+    for name in names:
+        values = []
+        for row in rows:
+            text = row.get(name)
+            try:
+                values.append(float(text) if text not in (None, "") else math.nan)
+            except ValueError:
+                values.append(math.nan)
+        columns[name] = np.asarray(values, dtype=np.float64)
+    return columns
+
+
+def load_run(path: str) -> Run:
+    """
+    :param path: a run folder
+    :return: the run, read back
+    """
+    if not is_run_dir(path):
+        raise ValueError(f"{path!r} is not a run folder (it needs config.yml and progress.csv, as `sb3-road train` writes).")
+    with open(os.path.join(path, "config.yml")) as file:
+        config = yaml.safe_load(file) or {}
+    run = Run(path=path, config=config, progress=_read_csv_columns(os.path.join(path, "progress.csv")))
+    history_path = os.path.join(path, "mixing_history.csv")
+    if os.path.isfile(history_path):
+        history = _read_csv_columns(history_path)
+        if history and "step" in history and "m" in history:
+            run.mixing_history = (history["step"], history["m"], history.get("reward", np.full(len(history["m"]), np.nan)))
+    return run
+
+
+def find_runs(patterns: list[str]) -> list[Run]:
+    """
+    :param patterns: run folders, globs, or folders that hold run folders (searched recursively)
+    :return: the runs, sorted by path
+    """
+    paths: set[str] = set()
+    for pattern in patterns:
+        matches = sorted(glob.glob(pattern)) or ([pattern] if os.path.exists(pattern) else [])
+        if not matches:
+            raise ValueError(f"No run folder matches {pattern!r}.")
+        for match in matches:
+            if is_run_dir(match):
+                paths.add(os.path.normpath(match))
+            elif os.path.isdir(match):
+                for root, _, _ in os.walk(match):
+                    if is_run_dir(root):
+                        paths.add(os.path.normpath(root))
+    if not paths:
+        raise ValueError(f"No run folders (config.yml + progress.csv) found in {', '.join(patterns)}.")
+    return [load_run(path) for path in sorted(paths)]
+
+
+def _group(runs: list[Run]) -> dict[str, dict[str, list[Run]]]:
+    """task -> method -> runs; the method names carry the algorithm when the runs use several."""
+    with_algo = len({run.config.get("algo") for run in runs}) > 1
+    groups: dict[str, dict[str, list[Run]]] = {}
+    for run in runs:
+        groups.setdefault(run.task, {}).setdefault(run.method(with_algo), []).append(run)
+    return groups
+
+
+def _write_csv(path: str, header: list[str], rows: list[list[Any]]) -> None:
+    temporary = f"{path}.tmp"
+    with open(temporary, "w", newline="") as file:
+        writer = csv.writer(file)
+        writer.writerow(header)
+        writer.writerows(rows)
+    os.replace(temporary, path)
+
+
+def _figure(n_panels: int, width: float = 4.0, height: float = 3.2):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n_cols = min(n_panels, 4)
+    n_rows = math.ceil(n_panels / n_cols)
+    figure, axes = plt.subplots(n_rows, n_cols, figsize=(width * n_cols, height * n_rows), squeeze=False)
+    for extra in axes.flat[n_panels:]:
+        extra.set_visible(False)
+    return figure, list(axes.flat[:n_panels])
+
+
+def _save(figure, out: str) -> None:
+    import matplotlib.pyplot as plt
+
+    root, extension = os.path.splitext(out)
+    temporary = f"{root}.tmp{extension or '.png'}"
+    figure.tight_layout()
+    figure.savefig(temporary, dpi=120)
+    plt.close(figure)
+    os.replace(temporary, out)
+
+
+def csv_path_for(out: str) -> str:
+    """:return: where the numbers behind the figure ``out`` go"""
+    return os.path.splitext(out)[0] + ".csv"
+
+
+# ---------------------------------------------------------------------------------------------- curves
+def curve_statistics(runs: list[Run]) -> list[list[Any]]:
+    """
+    Mean and standard deviation over seeds of the normalized score, on the evaluation steps that every seed
+    of a method reached (each seed's curve interpolated linearly between its evaluations).
+
+    :param runs: the runs
+    :return: rows ``task, method, step, mean, std, n_seeds``
+    """
+    rows = []
+    for task, methods in sorted(_group(runs).items()):
+        for method, group in sorted(methods.items()):
+            curves = [run.scores() for run in group]
+            curves = [(s, v) for s, v in curves if len(s)]
+            if not curves:
+                continue
+            low = max(s[0] for s, _ in curves)
+            high = min(s[-1] for s, _ in curves)
+            grid = np.unique(np.concatenate([s for s, _ in curves]))
+            grid = grid[(grid >= low) & (grid <= high)]
+            values = np.stack([np.interp(grid, s, v) for s, v in curves])
+            for step, mean, std in zip(grid, values.mean(axis=0), values.std(axis=0)):
+                rows.append([task, method, int(step), float(mean), float(std), len(curves)])
+    return rows
+
+
+def plot_curves(runs: list[Run], out: str) -> str:
+    """
+    Normalized return curves: mean and a band of one standard deviation over seeds, one line per method,
+    one panel per task (the paper's Figures 3 and 4).
+
+    :param runs: the runs
+    :param out: the image path
+    :return: the CSV path
+    """
+    rows = curve_statistics(runs)
+    if not rows:
+        raise ValueError(f"No evaluations ({SCORE_KEY}) in the runs' progress.csv: nothing to plot.")
+    tasks = sorted({row[0] for row in rows})
+    figure, axes = _figure(len(tasks))
+    for axis, task in zip(axes, tasks):
+        for method in sorted({row[1] for row in rows if row[0] == task}):
+            data = np.array([row[2:5] for row in rows if row[0] == task and row[1] == method], dtype=np.float64)
+            axis.plot(data[:, 0], data[:, 1], label=method)
+            axis.fill_between(data[:, 0], data[:, 1] - data[:, 2], data[:, 1] + data[:, 2], alpha=0.2)
+        axis.set_title(task)
+        axis.set_xlabel("environment steps")
+        axis.set_ylabel("normalized return")
+        axis.legend(fontsize="small")
+    _save(figure, out)
+    csv_path = csv_path_for(out)
+    _write_csv(csv_path, ["task", "method", "step", "mean", "std", "n_seeds"], rows)
+    return csv_path
+
+
+# ---------------------------------------------------------------------------------------------- mixing
+def mixing_statistics(runs: list[Run]) -> list[list[Any]]:
+    """
+    The mixing ratio over training steps, averaged over seeds. Between two choices a run's ratio is the last one
+    chosen; the grid is the union of the steps at which the seeds chose, from the latest first choice on.
+
+    :param runs: the runs
+    :return: rows ``task, method, step, mean_m, std_m, n_seeds``
+    """
+    rows = []
+    for task, methods in sorted(_group(runs).items()):
+        for method, group in sorted(methods.items()):
+            histories = [run.mixing_history[:2] for run in group if len(run.mixing_history[0])]
+            if not histories:
+                continue
+            start = max(steps[0] for steps, _ in histories)
+            grid = np.unique(np.concatenate([steps for steps, _ in histories]))
+            grid = grid[grid >= start]
+            values = []
+            for steps, ratios in histories:
+                order = np.argsort(steps, kind="stable")
+                steps, ratios = steps[order], ratios[order]
+                index = np.searchsorted(steps, grid, side="right") - 1
+                values.append(ratios[index])
+            stacked = np.stack(values)
+            for step, mean, std in zip(grid, stacked.mean(axis=0), stacked.std(axis=0)):
+                rows.append([task, method, int(step), float(mean), float(std), len(histories)])
+    return rows
+
+
+def plot_mixing(runs: list[Run], out: str) -> str:
+    """
+    The mixing-ratio pattern over training steps (the paper's Figure 5).
+
+    :param runs: the runs
+    :param out: the image path
+    :return: the CSV path
+    """
+    rows = mixing_statistics(runs)
+    if not rows:
+        raise ValueError("No mixing_history.csv with rows in the runs: nothing to plot (fixed-ratio runs have none).")
+    tasks = sorted({row[0] for row in rows})
+    figure, axes = _figure(len(tasks))
+    for axis, task in zip(axes, tasks):
+        for method in sorted({row[1] for row in rows if row[0] == task}):
+            data = np.array([row[2:5] for row in rows if row[0] == task and row[1] == method], dtype=np.float64)
+            axis.step(data[:, 0], data[:, 1], where="post", label=method)
+            axis.fill_between(data[:, 0], data[:, 1] - data[:, 2], data[:, 1] + data[:, 2], step="post", alpha=0.2)
+        axis.set_title(task)
+        axis.set_xlabel("environment steps")
+        axis.set_ylabel("mixing ratio m")
+        axis.set_ylim(-0.02, 1.02)
+        axis.legend(fontsize="small")
+    _save(figure, out)
+    csv_path = csv_path_for(out)
+    _write_csv(csv_path, ["task", "method", "step", "mean_m", "std_m", "n_seeds"], rows)
+    return csv_path
+
+
+# ---------------------------------------------------------------------------------------------- sensitivity
+def exploration_parameter(spec: str) -> float | None:
+    """
+    The exploration parameter ``c`` of a UCB-type mixing spec (``road:c=0.5``). A spec without ``c`` uses the
+    strategy's default, read from ``sb3_road.mixing`` when it is importable.
+
+    :param spec: a mixing spec
+    :return: ``c``, or None for strategies without one
+    """
+    match = re.search(r"(?:^|[:,])c=([^,:]+)", str(spec))
+    if match:
+        return float(match.group(1))
+    try:
+        from sb3_road.mixing import parse_mixing_spec
+
+        strategy = parse_mixing_spec(str(spec))
+        strategy = strategy[0] if isinstance(strategy, tuple) else strategy
+        c = getattr(strategy, "c", None)
+        return None if c is None else float(c)
+    except Exception:
+        return None
+
+
+def sensitivity_statistics(runs: list[Run]) -> list[list[Any]]:
+    """
+    Final normalized score against the exploration parameter ``c``, mean and standard deviation over seeds.
+
+    :param runs: the runs (those without ``c`` are left out)
+    :return: rows ``task, algo, c, mean, std, n_seeds``
+    """
+    table: dict[tuple[str, str, float], list[float]] = {}
+    for run in runs:
+        c = exploration_parameter(run.config.get("mixing", ""))
+        score = run.final_score()
+        if c is None or math.isnan(score):
+            continue
+        table.setdefault((run.task, str(run.config.get("algo", "?")), c), []).append(score)
+    return [
+        [task, algo, c, float(np.mean(scores)), float(np.std(scores)), len(scores)]
+        for (task, algo, c), scores in sorted(table.items())
+    ]
+
+
+def plot_sensitivity(runs: list[Run], out: str) -> str:
+    """
+    Score against the exploration parameter ``c`` (the paper's Figure 6).
+
+    :param runs: the runs
+    :param out: the image path
+    :return: the CSV path
+    """
+    rows = sensitivity_statistics(runs)
+    if not rows:
+        raise ValueError("No run with a UCB mixing spec (e.g. road:c=0.5) and an evaluation: nothing to plot.")
+    tasks = sorted({row[0] for row in rows})
+    figure, axes = _figure(len(tasks))
+    for axis, task in zip(axes, tasks):
+        for algo in sorted({row[1] for row in rows if row[0] == task}):
+            data = np.array([row[2:5] for row in rows if row[0] == task and row[1] == algo], dtype=np.float64)
+            axis.errorbar(data[:, 0], data[:, 1], yerr=data[:, 2], marker="o", capsize=3, label=algo)
+        axis.set_title(task)
+        axis.set_xlabel("exploration parameter c")
+        axis.set_ylabel("final normalized return")
+        axis.legend(fontsize="small")
+    _save(figure, out)
+    csv_path = csv_path_for(out)
+    _write_csv(csv_path, ["task", "algo", "c", "mean", "std", "n_seeds"], rows)
+    return csv_path
+
+
+# ---------------------------------------------------------------------------------------------- aggregate
+def score_matrices(runs: list[Run]) -> tuple[dict[str, np.ndarray], list[str]]:
+    """
+    Final scores as rliable wants them: one ``(n_seeds, n_tasks)`` matrix per method.
+
+    :param runs: the runs
+    :return: ``(method -> matrix, task names)``
+    """
+    groups = _group(runs)
+    tasks = sorted(groups)
+    methods = sorted({method for per_task in groups.values() for method in per_task})
+    matrices: dict[str, np.ndarray] = {}
+    for method in methods:
+        columns = []
+        for task in tasks:
+            scores = [run.final_score() for run in sorted(groups[task].get(method, []), key=lambda r: str(r.seed))]
+            scores = [score for score in scores if not math.isnan(score)]
+            if not scores:
+                raise ValueError(f"Method {method!r} has no evaluated run on task {task!r}; aggregate needs every pair.")
+            columns.append(scores)
+        n_seeds = min(len(column) for column in columns)
+        matrices[method] = np.array([column[:n_seeds] for column in columns], dtype=np.float64).T
+    return matrices, tasks
+
+
+def aggregate_statistics(runs: list[Run], reps: int = 2000, seed: int = 0) -> tuple[list[list[Any]], list[list[Any]]]:
+    """
+    IQM and mean with 95% stratified-bootstrap intervals per method, and the probability of improvement of each
+    method over each other one, computed with rliable.
+
+    :param runs: the runs
+    :param reps: bootstrap repetitions
+    :param seed: seed of the bootstrap
+    :return: ``(rows method, metric, estimate, low, high, n_seeds, n_tasks ; rows x, y, probability, low, high)``
+    """
+    from rliable import library as rly
+    from rliable import metrics
+
+    matrices, tasks = score_matrices(runs)
+
+    def iqm_and_mean(scores: np.ndarray) -> np.ndarray:
+        return np.array([metrics.aggregate_iqm(scores), metrics.aggregate_mean(scores)])
+
+    with warnings.catch_warnings():
+        # rliable 1.2 hands arch a RandomState, which arch 7 accepts with a FutureWarning
+        warnings.simplefilter("ignore", FutureWarning)
+        point, interval = rly.get_interval_estimates(
+            matrices, iqm_and_mean, reps=reps, random_state=np.random.RandomState(seed)
+        )
+    rows = []
+    for method in sorted(matrices):
+        for index, metric in enumerate(("IQM", "mean")):
+            rows.append(
+                [
+                    method,
+                    metric,
+                    float(point[method][index]),
+                    float(interval[method][0, index]),
+                    float(interval[method][1, index]),
+                    matrices[method].shape[0],
+                    len(tasks),
+                ]
+            )
+    improvement_rows = []
+    pairs = {f"{x},{y}": (matrices[x], matrices[y]) for x in sorted(matrices) for y in sorted(matrices) if x != y}
+    if pairs:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            pair_point, pair_interval = rly.get_interval_estimates(
+                pairs, metrics.probability_of_improvement, reps=reps, random_state=np.random.RandomState(seed)
+            )
+        for key in pairs:
+            x, y = key.split(",", 1)
+            improvement_rows.append(
+                [x, y, float(np.squeeze(pair_point[key])), *(float(v) for v in np.ravel(pair_interval[key])[:2])]
+            )
+    return rows, improvement_rows
+
+
+def plot_aggregate(runs: list[Run], out: str, reps: int = 2000, seed: int = 0) -> str:
+    """
+    IQM and mean over tasks and seeds with 95% stratified-bootstrap intervals, and the probability of improvement
+    (rliable, Agarwal et al. 2021).
+
+    :param runs: the runs
+    :param out: the image path
+    :param reps: bootstrap repetitions
+    :param seed: seed of the bootstrap
+    :return: the CSV path (the probabilities of improvement go to ``FIG_improvement.csv``)
+    """
+    rows, improvement_rows = aggregate_statistics(runs, reps=reps, seed=seed)
+    methods = sorted({row[0] for row in rows})
+    figure, axes = _figure(3 if improvement_rows else 2, width=4.0, height=0.5 + 0.45 * max(len(methods), 2))
+    for axis, metric in zip(axes, ("IQM", "mean")):
+        data = [row for row in rows if row[1] == metric]
+        for position, row in enumerate(data):
+            axis.plot([row[3], row[4]], [position, position], linewidth=6, alpha=0.5)
+            axis.plot([row[2]], [position], "k|", markersize=12)
+        axis.set_yticks(range(len(data)), [row[0] for row in data])
+        axis.set_title(metric)
+        axis.set_xlabel("normalized score")
+    if improvement_rows:
+        axis = axes[2]
+        for position, row in enumerate(improvement_rows):
+            axis.plot([row[3], row[4]], [position, position], linewidth=6, alpha=0.5)
+            axis.plot([row[2]], [position], "k|", markersize=12)
+        axis.set_yticks(range(len(improvement_rows)), [f"P({row[0]} > {row[1]})" for row in improvement_rows])
+        axis.axvline(0.5, color="grey", linestyle="--", linewidth=1)
+        axis.set_title("probability of improvement")
+    _save(figure, out)
+    csv_path = csv_path_for(out)
+    _write_csv(csv_path, ["method", "metric", "estimate", "ci_low", "ci_high", "n_seeds", "n_tasks"], rows)
+    if improvement_rows:
+        _write_csv(
+            os.path.splitext(out)[0] + "_improvement.csv",
+            ["method_x", "method_y", "probability", "ci_low", "ci_high"],
+            improvement_rows,
+        )
+    return csv_path
+
+
+PLOTTERS = {"curves": plot_curves, "mixing": plot_mixing, "sensitivity": plot_sensitivity, "aggregate": plot_aggregate}
+
+
+def plot(patterns: list[str], out: str, kind: str = "curves") -> str:
+    """
+    Draw one of :data:`PLOT_KINDS` from run folders.
+
+    :param patterns: run folders or globs
+    :param out: the image path (``.png``, ``.pdf``, ``.svg``)
+    :param kind: the figure
+    :return: the path of the CSV with the numbers behind the figure
+    """
+    if kind not in PLOTTERS:
+        raise ValueError(f"Unknown plot kind {kind!r}; choose one of {', '.join(PLOT_KINDS)}.")
+    runs = find_runs(patterns)
+    directory = os.path.dirname(os.path.abspath(out))
+    os.makedirs(directory, exist_ok=True)
+    return PLOTTERS[kind](runs, out)

@@ -1,0 +1,131 @@
+import csv
+import os
+
+import numpy as np
+import pytest
+import yaml
+
+from sb3_road import plots
+
+
+def write_run(root, name, env="Task-v0", algo="calql", mixing="road", seed=0, evals=(), history=()):
+    """A fake run folder in the layout of `sb3-road train`."""
+    path = os.path.join(root, name)
+    os.makedirs(path)
+    with open(os.path.join(path, "config.yml"), "w") as file:
+        yaml.safe_dump(dict(env=env, algo=algo, mixing=mixing, seed=seed), file)
+    with open(os.path.join(path, "progress.csv"), "w", newline="") as file:
+        writer = csv.writer(file)
+        writer.writerow(["time/total_timesteps", "eval/normalized_score", "train/critic_loss"])
+        for step, score in evals:
+            writer.writerow([step, "", 1.0])  # a training row without evaluation
+            writer.writerow([step, score, ""])
+    if history:
+        with open(os.path.join(path, "mixing_history.csv"), "w", newline="") as file:
+            writer = csv.writer(file)
+            writer.writerow(["step", "m", "reward"])
+            writer.writerows(history)
+    return path
+
+
+def read_csv(path):
+    with open(path, newline="") as file:
+        return list(csv.DictReader(file))
+
+
+def test_curves(tmp_path):
+    write_run(tmp_path, "a0", seed=0, evals=[(0, 0.0), (100, 0.4), (200, 0.6)])
+    write_run(tmp_path, "a1", seed=1, evals=[(0, 0.2), (100, 0.6), (200, 1.0)])
+    write_run(tmp_path, "b0", mixing="fixed:0.5", evals=[(0, 0.1), (200, 0.3)])
+    write_run(tmp_path, "c0", env="Other-v0", evals=[(0, 0.5), (50, 0.7)])
+    out = str(tmp_path / "fig" / "curves.png")
+    csv_path = plots.plot([str(tmp_path / "*")], out, kind="curves")
+    assert os.path.getsize(out) > 1000 and csv_path == str(tmp_path / "fig" / "curves.csv")
+    rows = read_csv(csv_path)
+    road = [r for r in rows if r["task"] == "Task-v0" and r["method"] == "road"]
+    assert [int(r["step"]) for r in road] == [0, 100, 200]
+    assert [float(r["mean"]) for r in road] == pytest.approx([0.1, 0.5, 0.8])
+    assert [float(r["std"]) for r in road] == pytest.approx([0.1, 0.1, 0.2])
+    assert {r["n_seeds"] for r in road} == {"2"}
+    fixed = [r for r in rows if r["method"] == "fixed:0.5"]
+    assert [float(r["mean"]) for r in fixed] == pytest.approx([0.1, 0.3])
+    assert {r["task"] for r in rows} == {"Task-v0", "Other-v0"}
+
+
+def test_curves_interpolate_on_common_steps(tmp_path):
+    write_run(tmp_path, "a0", seed=0, evals=[(0, 0.0), (100, 1.0)])
+    write_run(tmp_path, "a1", seed=1, evals=[(0, 0.0), (50, 0.0), (150, 1.0)])
+    rows = read_csv(plots.plot([str(tmp_path)], str(tmp_path / "c.png")))
+    # the grid stops at the shortest seed (100); seed 1 at step 100 is interpolated to 0.5
+    assert [int(r["step"]) for r in rows] == [0, 50, 100]
+    assert [float(r["mean"]) for r in rows] == pytest.approx([0.0, 0.25, 0.75])
+
+
+def test_mixing(tmp_path):
+    write_run(tmp_path, "a0", seed=0, evals=[(0, 0.0)], history=[(10, 0.1, 0.0), (30, 0.5, 1.0)])
+    write_run(tmp_path, "a1", seed=1, evals=[(0, 0.0)], history=[(10, 0.3, 0.0), (20, 0.1, 0.0)])
+    write_run(tmp_path, "fixed", mixing="fixed:0.5", evals=[(0, 0.0)])  # no history: left out
+    out = str(tmp_path / "m.png")
+    rows = read_csv(plots.plot([str(tmp_path / "*")], out, kind="mixing"))
+    assert os.path.getsize(out) > 1000
+    assert [int(r["step"]) for r in rows] == [10, 20, 30]
+    assert [float(r["mean_m"]) for r in rows] == pytest.approx([0.2, 0.1, 0.3])
+    assert {r["method"] for r in rows} == {"road"}
+
+
+def test_sensitivity(tmp_path):
+    for seed, score in enumerate([0.2, 0.4]):
+        write_run(tmp_path, f"c05_{seed}", mixing="road:c=0.5", seed=seed, evals=[(0, 0.0), (100, score)])
+    write_run(tmp_path, "c2", mixing="road:c=2", evals=[(0, 0.0), (100, 0.9)])
+    write_run(tmp_path, "fixed", mixing="fixed:0.3", evals=[(100, 0.1)])  # no c: left out
+    rows = read_csv(plots.plot([str(tmp_path / "*")], str(tmp_path / "s.png"), kind="sensitivity"))
+    assert [float(r["c"]) for r in rows] == [0.5, 2.0]
+    assert [float(r["mean"]) for r in rows] == pytest.approx([0.3, 0.9])
+    assert [int(r["n_seeds"]) for r in rows] == [2, 1]
+
+
+def test_aggregate(tmp_path):
+    rng = np.random.default_rng(0)
+    finals = {}
+    for task in ("A-v0", "B-v0"):
+        for seed in range(5):
+            good, bad = 0.8 + 0.1 * rng.random(), 0.1 * rng.random()
+            finals[(task, seed)] = (good, bad)
+            write_run(tmp_path, f"{task}_road_{seed}", env=task, seed=seed, evals=[(0, 0.0), (10, good)])
+            write_run(tmp_path, f"{task}_fixed_{seed}", env=task, mixing="fixed:0.5", seed=seed, evals=[(0, 0.0), (10, bad)])
+    out = str(tmp_path / "agg.png")
+    rows = read_csv(plots.plot([str(tmp_path)], out, kind="aggregate"))
+    assert os.path.getsize(out) > 1000
+    by_key = {(r["method"], r["metric"]): r for r in rows}
+    road_mean = np.mean([v[0] for v in finals.values()])
+    assert float(by_key[("road", "mean")]["estimate"]) == pytest.approx(road_mean)
+    for row in rows:
+        assert float(row["ci_low"]) <= float(row["estimate"]) <= float(row["ci_high"])
+        assert row["n_seeds"] == "5" and row["n_tasks"] == "2"
+    improvement = read_csv(str(tmp_path / "agg_improvement.csv"))
+    probability = {(r["method_x"], r["method_y"]): float(r["probability"]) for r in improvement}
+    assert probability[("road", "fixed:0.5")] == pytest.approx(1.0)
+    assert probability[("fixed:0.5", "road")] == pytest.approx(0.0)
+
+
+def test_bad_input(tmp_path):
+    with pytest.raises(ValueError, match="No run folder matches"):
+        plots.plot([str(tmp_path / "nothing*")], str(tmp_path / "x.png"))
+    with pytest.raises(ValueError, match="No run folders"):
+        plots.plot([str(tmp_path)], str(tmp_path / "x.png"))
+    write_run(tmp_path, "a", evals=[(0, 0.1)])
+    with pytest.raises(ValueError, match="Unknown plot kind"):
+        plots.plot([str(tmp_path / "a")], str(tmp_path / "x.png"), kind="bars")
+    with pytest.raises(ValueError, match="mixing_history"):
+        plots.plot([str(tmp_path / "a")], str(tmp_path / "x.png"), kind="mixing")
+    write_run(tmp_path, "b", env="B-v0", mixing="fixed:0.5", evals=[(0, 0.1)])
+    with pytest.raises(ValueError, match="aggregate needs every pair"):
+        plots.plot([str(tmp_path)], str(tmp_path / "x.png"), kind="aggregate")
+
+
+def test_import_is_light():
+    import subprocess
+    import sys
+
+    code = "import sys, sb3_road.plots; assert 'matplotlib' not in sys.modules and 'rliable' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True, env={**os.environ, "PYTHONPATH": os.getcwd()})
