@@ -496,13 +496,14 @@ def plot_aggregate(runs: list[Run], out: str, reps: int = 2000, seed: int = 0) -
 PLOTTERS = {"curves": plot_curves, "mixing": plot_mixing, "sensitivity": plot_sensitivity, "aggregate": plot_aggregate}
 
 
-def plot(patterns: list[str], out: str, kind: str = "curves") -> str:
+def plot(patterns: list[str], out: str, kind: str = "curves", reps: int = 2000) -> str:
     """
     Draw one of :data:`PLOT_KINDS` from run folders.
 
     :param patterns: run folders or globs
     :param out: the image path (``.png``, ``.pdf``, ``.svg``)
     :param kind: the figure
+    :param reps: bootstrap repetitions (``aggregate`` only)
     :return: the path of the CSV with the numbers behind the figure
     """
     if kind not in PLOTTERS:
@@ -510,4 +511,6 @@ def plot(patterns: list[str], out: str, kind: str = "curves") -> str:
     runs = find_runs(patterns)
     directory = os.path.dirname(os.path.abspath(out))
     os.makedirs(directory, exist_ok=True)
+    if kind == "aggregate":
+        return plot_aggregate(runs, out, reps=reps)
     return PLOTTERS[kind](runs, out)

@@ -94,7 +94,7 @@ def test_aggregate(tmp_path):
             write_run(tmp_path, f"{task}_road_{seed}", env=task, seed=seed, evals=[(0, 0.0), (10, good)])
             write_run(tmp_path, f"{task}_fixed_{seed}", env=task, mixing="fixed:0.5", seed=seed, evals=[(0, 0.0), (10, bad)])
     out = str(tmp_path / "agg.png")
-    rows = read_csv(plots.plot([str(tmp_path)], out, kind="aggregate"))
+    rows = read_csv(plots.plot([str(tmp_path)], out, kind="aggregate", reps=300))
     assert os.path.getsize(out) > 1000
     by_key = {(r["method"], r["metric"]): r for r in rows}
     road_mean = np.mean([v[0] for v in finals.values()])
