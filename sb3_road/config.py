@@ -13,6 +13,7 @@ import difflib
 import importlib
 import inspect
 import os
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -53,7 +54,9 @@ RUN_DEFAULTS: dict[str, Any] = {
 #: Keys of rl-zoo3's format that are translated into run keys (rl-zoo3 name -> ours).
 ZOO_ALIASES = {"n_timesteps": "online_steps"}
 #: Keys of rl-zoo3's format that rl-zoo3 consumes itself and that a plain run ignores.
-ZOO_IGNORED = ("n_envs", "normalize", "frame_stack", "env_wrapper", "vec_env_wrapper", "monitor_kwargs", "callback")
+ZOO_IGNORED = ("n_envs", "normalize", "frame_stack", "env_wrapper", "vec_env_wrapper", "monitor_kwargs")
+#: The callback that carries the mixing spec in rl-zoo3 files.
+ZOO_MIXING_CALLBACK = "sb3_road.zoo.MixingSpecCallback"
 
 #: Arguments the run sets itself and that a configuration may not give.
 RESERVED = ("env", "seed", "device", "verbose", "tensorboard_log", "_init_setup_model")
@@ -244,6 +247,8 @@ def normalize_config(config: dict[str, Any]) -> dict[str, Any]:
             config[key] = config.pop(zoo_key)
     for key in ZOO_IGNORED:
         config.pop(key, None)
+    if "callback" in config:
+        _read_zoo_callbacks(config)
     for key in ("policy_kwargs", "replay_buffer_kwargs", "env_kwargs", "mixing_kwargs"):
         if isinstance(config.get(key), str):
             config[key] = _restricted_eval(config[key], key)
@@ -294,6 +299,24 @@ def normalize_config(config: dict[str, Any]) -> dict[str, Any]:
     if config["env"] is None:
         raise ValueError("No environment given: set 'env' in the config or pass --env ID.")
     return config
+
+
+def _read_zoo_callbacks(config: dict[str, Any]) -> None:
+    """Turn rl-zoo3's ``callback: [sb3_road.zoo.MixingSpecCallback: {spec: ..., ...}]`` into ``mixing``/``mixing_kwargs``."""
+    entries = config.pop("callback")
+    if entries is None:
+        return
+    for entry in entries if isinstance(entries, list) else [entries]:
+        name, kwargs = (next(iter(entry.items())) if isinstance(entry, dict) else (entry, {}))
+        if name != ZOO_MIXING_CALLBACK:
+            warnings.warn(f"sb3-road train ignores the rl-zoo3 callback {name!r}; only {ZOO_MIXING_CALLBACK} is read.")
+            continue
+        kwargs = dict(kwargs or {})
+        spec = kwargs.pop("spec", "road")
+        for key, value in (("mixing", spec), ("mixing_kwargs", kwargs)):
+            if key in config and config[key] != value:
+                raise ValueError(f"{key!r} is given twice, as {config[key]!r} and in the callback as {value!r}.")
+            config[key] = value
 
 
 def resolve_config(
