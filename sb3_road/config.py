@@ -346,6 +346,8 @@ def resolve_config(
         base = load_config_file(config, env_id)
     if env_id is not None:
         base["env"] = env_id
+    if "callback" in base:
+        _read_zoo_callbacks(base)  # so that --mixing replaces the file's spec instead of clashing with it
     base.update(overrides or {})
     return normalize_config(base)
 
