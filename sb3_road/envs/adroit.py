@@ -9,8 +9,8 @@ from sb3_road.envs.wrappers import GoalReachingWrapper
 
 ADROIT_TASKS = ("door", "pen", "relocate", "hammer")
 
-#: Episode lengths of the binary tasks (Cal-QL: pen 100, the others 200).
-ADROIT_MAX_EPISODE_STEPS = {"door": 200, "pen": 100, "relocate": 200, "hammer": 200}
+#: Episode lengths of the binary tasks: 200, as in the paper (Appendix A.2) and gymnasium-robotics' registrations.
+ADROIT_MAX_EPISODE_STEPS = {"door": 200, "pen": 200, "relocate": 200, "hammer": 200}
 
 #: Index of the door hinge angle in the door observation (``qpos[1:-2]`` (27), latch, door hinge, ...).
 DOOR_HINGE_INDEX = 28

@@ -1,5 +1,6 @@
 """Normalized scores of the paper's tasks (ROAD, Appendix C.1)."""
 
+import re
 from collections.abc import Sequence
 
 import numpy as np
@@ -96,7 +97,8 @@ def normalized_score(
         return kitchen_score(returns)
     if ref_min_score is None and ref_max_score is None:
         for name, refs in D4RL_REF_SCORES.items():
-            if name in env_id.lower() and "binary" not in env_id.lower():
+            # "pen" must match "AdroitHandPen-v1" or "D4RL/pen/human-v2", never "Pendulum-v1"
+            if re.search(rf"(^|[^a-z]|adroithand){name}([^a-z]|$)", env_id.lower()):
                 ref_min_score, ref_max_score = refs
                 break
     return float(np.mean(reference_normalized_score(returns, ref_min_score, ref_max_score)))
