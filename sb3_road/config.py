@@ -480,6 +480,8 @@ def build_model(
     if "train_freq" in kwargs and isinstance(kwargs["train_freq"], list):
         kwargs["train_freq"] = tuple(kwargs["train_freq"])
     kwargs.update(replay_buffer_class=MixedReplayBuffer, replay_buffer_kwargs=buffer_kwargs)
+    resolved_out = _plain(resolved)  # before the constructor, which fills policy_kwargs in place
+    resolved_out["dataset"] = resolved["dataset"] if isinstance(resolved["dataset"], (str, os.PathLike)) else dataset.source
     try:
         model = cls(
             resolved["policy"],
@@ -496,8 +498,6 @@ def build_model(
     callbacks = []
     if strategy is not None:
         callbacks.append(make_mixing_callback(strategy, resolved["mixing_kwargs"]))
-    resolved_out = _plain(resolved)
-    resolved_out["dataset"] = resolved["dataset"] if isinstance(resolved["dataset"], (str, os.PathLike)) else dataset.source
     info = BuildInfo(
         config=resolved_out,
         algorithm_kwargs=kwargs,

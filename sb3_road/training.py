@@ -22,6 +22,7 @@ import math
 import os
 import shutil
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -357,7 +358,7 @@ def _run_in(
             mixing_callback.load_mixing_state(state_path)
         os.replace(os.path.join(staging, "progress.csv"), os.path.join(staging, "progress.previous.csv"))
     _write_yaml(os.path.join(staging, "config.yml"), resolved)
-    model.set_logger(configure(staging, ["csv", "tensorboard"]))
+    model.set_logger(configure(staging, _log_formats()))
 
     result = RunResult(out=staging, config=resolved, dataset_size=len(info.dataset))
     evaluator = Evaluator(info, resolved["eval_episodes"], resolved["seed"])
@@ -407,6 +408,15 @@ def _run_in(
         },
     )
     return result
+
+
+def _log_formats() -> list[str]:
+    try:
+        from torch.utils.tensorboard import SummaryWriter  # noqa: F401
+    except ImportError:
+        warnings.warn("tensorboard is not installed: the run writes progress.csv only (pip install tensorboard).")
+        return ["csv"]
+    return ["csv", "tensorboard"]
 
 
 def _number(value: float) -> float | None:
