@@ -1,9 +1,32 @@
-"""The ``sb3-road`` command line: a thin dispatcher, one ``_add_<cmd>_parser`` and handler per subcommand."""
+"""
+The ``sb3-road`` command line: a thin dispatcher, one ``_add_<cmd>_parser`` and handler per subcommand.
+
+- ``sb3-road train``: one offline-to-online run (:mod:`sb3_road.training`), configured through
+  :func:`sb3_road.config.build_model`;
+- ``sb3-road plot``: the paper's figures from run folders (:mod:`sb3_road.plots`);
+- ``sb3-road demo``: Cal-QL with ROAD and with Fixed-0.5 on a small local PointMaze dataset, side by side;
+- ``sb3-road collect``: make a dataset (:mod:`sb3_road.datasets.cli`).
+
+Bad input (an unknown environment, algorithm, mixing spec or key, a config that does not parse, a dataset that
+does not fit the environment, ``--resume`` of a folder that is not a run) exits with code 2 and a one-line
+message; ``--debug`` shows the traceback instead.
+"""
 
 import argparse
+import os
+import sys
+import traceback
 from collections.abc import Sequence
+from typing import Any
+
+EXIT_BAD_INPUT = 2
 
 
+class BadInput(ValueError):
+    """A ValueError raised while reading the user's input (exit code 2)."""
+
+
+# ---------------------------------------------------------------------------------------------- collect
 def _add_collect_parser(subparsers: argparse._SubParsersAction) -> None:
     from sb3_road.datasets.cli import add_collect_arguments
 
@@ -18,14 +41,164 @@ def _run_collect(args: argparse.Namespace) -> int:
     return run_collect(args)
 
 
+# ---------------------------------------------------------------------------------------------- train
+def _add_common_run_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--device", choices=["cpu", "cuda", "auto"], default=None, help="PyTorch device (default: auto)")
+    parser.add_argument(
+        "--num-threads", type=int, default=1, help="PyTorch CPU threads (default 1, the fastest on a few shared cores)"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="do not show progress bars")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
+
+
+def _add_train_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "train",
+        help="pre-train offline, then fine-tune online, and write a run folder",
+        description="Pre-train offline, then fine-tune online with a mixing strategy; evaluate the normalized score "
+        "every --eval-every steps and write config.yml, progress.csv, mixing_history.csv, model.zip and TensorBoard "
+        "logs into --out. CONFIG.yml is a flat run config or an rl-zoo3 file (zoo_configs/*.yml, pick the entry "
+        "with --env); options and -p key=value replace its values.",
+    )
+    parser.add_argument("config", nargs="?", default=None, metavar="CONFIG.yml", help="run configuration (YAML)")
+    parser.add_argument("--env", default=None, metavar="ID", help="environment id, e.g. sb3_road/PointMaze-UMaze-Eval-v0")
+    parser.add_argument("--algo", default=None, help="calql, cql, sac, td3 or tqc (default calql)")
+    parser.add_argument("--dataset", default=None, metavar="ID|PATH", help="Minari id, Minari folder or .npz file")
+    parser.add_argument(
+        "--mixing", default=None, metavar="SPEC", help="road, road:c=0.5, fixed:0.3, buffer, decreasing, uniform, ..."
+    )
+    parser.add_argument("--offline-steps", type=int, default=None, metavar="N", help="offline gradient steps")
+    parser.add_argument("--online-steps", type=int, default=None, metavar="N", help="online environment steps")
+    parser.add_argument("--seed", type=int, default=None, metavar="S")
+    parser.add_argument("--eval-every", type=int, default=None, metavar="N", help="environment steps between evaluations")
+    parser.add_argument("--eval-episodes", type=int, default=None, metavar="N", help="episodes per evaluation")
+    parser.add_argument("--out", default=None, metavar="DIR", help="run folder (default runs/<env>-<algo>-<mixing>-s<seed>)")
+    parser.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR")
+    parser.add_argument(
+        "-p", "--param", action="append", default=[], metavar="key=value", help="set any config key (repeatable)"
+    )
+    _add_common_run_arguments(parser)
+    parser.set_defaults(handler=_run_train)
+
+
+def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    from sb3_road.config import parse_overrides
+
+    overrides = parse_overrides(args.param)
+    for key in ("algo", "dataset", "mixing", "offline_steps", "online_steps", "seed", "eval_every", "eval_episodes", "device"):
+        value = getattr(args, key)
+        if value is not None:
+            overrides[key] = value
+    return overrides
+
+
+def default_out(config: dict[str, Any]) -> str:
+    """:return: the default run folder of a resolved configuration"""
+    name = f"{config['env']}-{config['algo']}-{config['mixing']}-s{config['seed']}"
+    safe = "".join(char if char.isalnum() or char in "-_.=" else "_" for char in name)
+    return os.path.join("runs", safe)
+
+
+def _set_threads(args: argparse.Namespace) -> None:
+    if args.num_threads is not None and args.num_threads > 0:
+        import torch as th
+
+        th.set_num_threads(args.num_threads)
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    from sb3_road.config import resolve_config
+    from sb3_road.training import format_summary, train_run
+
+    _set_threads(args)
+    overrides = _train_overrides(args)
+    if args.resume is not None:
+        if args.config is not None or args.env is not None:
+            raise BadInput("--resume reads the run's own config.yml: give no CONFIG.yml and no --env.")
+        result = train_run(overrides=overrides, resume=args.resume, progress_bar=not args.no_progress)
+    else:
+        if args.config is None and args.env is None:
+            raise BadInput("Give a CONFIG.yml or --env ID (and --dataset ID|PATH); see `sb3-road train --help`.")
+        resolved = resolve_config(args.config, overrides, args.env)  # fails early, before any folder is made
+        out = args.out or default_out(resolved)
+        result = train_run(resolved, out=out, progress_bar=not args.no_progress)
+    print(format_summary(result))
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- plot
+def _add_plot_parser(subparsers: argparse._SubParsersAction) -> None:
+    from sb3_road.plots import PLOT_KINDS
+
+    parser = subparsers.add_parser(
+        "plot",
+        help="draw the paper's figures from run folders",
+        description="Draw a figure from run folders (or globs, or folders holding runs) and write the numbers "
+        "behind it to FIG.csv.",
+    )
+    parser.add_argument("runs", nargs="+", metavar="RUN_DIR_OR_GLOB")
+    parser.add_argument("--out", required=True, metavar="FIG.png", help="the image (.png, .pdf or .svg)")
+    parser.add_argument("--kind", choices=PLOT_KINDS, default="curves", help="the figure (default curves)")
+    parser.add_argument("--reps", type=int, default=2000, help="bootstrap repetitions of --kind aggregate")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
+    parser.set_defaults(handler=_run_plot)
+
+
+def _run_plot(args: argparse.Namespace) -> int:
+    from sb3_road.plots import plot
+
+    csv_path = plot(args.runs, args.out, kind=args.kind, reps=args.reps)
+    print(f"wrote {args.out} and {csv_path}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- demo
+def _add_demo_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "demo",
+        help="Cal-QL with ROAD vs Fixed-0.5 on a small local PointMaze dataset (a few minutes on CPU)",
+        description="Make (or reuse) a small PointMaze dataset in the local Minari store, run Cal-QL with ROAD and "
+        "with a fixed mixing ratio of 0.5 side by side, and plot the comparison. Nothing is downloaded.",
+    )
+    parser.add_argument("--out", default="runs/demo", metavar="DIR", help="where the runs and the plot go")
+    parser.add_argument("--maze", default="umaze", choices=["umaze", "medium", "large"])
+    parser.add_argument("--dataset-steps", type=int, default=20_000, help="transitions of the generated dataset")
+    parser.add_argument("--offline-steps", type=int, default=2_000)
+    parser.add_argument("--online-steps", type=int, default=5_000)
+    parser.add_argument("--eval-every", type=int, default=1_000)
+    parser.add_argument("--eval-episodes", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("-p", "--param", action="append", default=[], metavar="key=value", help="set any config key")
+    _add_common_run_arguments(parser)
+    parser.set_defaults(handler=_run_demo)
+
+
+def _run_demo(args: argparse.Namespace) -> int:
+    from sb3_road.demo import run_demo
+
+    _set_threads(args)
+    run_demo(args)
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- dispatch
 def build_parser() -> argparse.ArgumentParser:
     """
     :return: the ``sb3-road`` argument parser
     """
     parser = argparse.ArgumentParser(prog="sb3-road", description="Offline-to-online RL with ROAD for Stable-Baselines3")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    _add_train_parser(subparsers)
+    _add_plot_parser(subparsers)
+    _add_demo_parser(subparsers)
     _add_collect_parser(subparsers)
+    # `sweep` (a later issue) adds itself here with the same pattern
     return parser
+
+
+def _one_line(error: BaseException) -> str:
+    text = " ".join(str(error).split())
+    return text or type(error).__name__
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -33,14 +206,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     Entry point of ``sb3-road``.
 
     :param argv: arguments (None: ``sys.argv[1:]``)
-    :return: exit code
+    :return: exit code (2 for bad input)
     """
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "handler", None) is None:
         parser.print_help()
-        return 2
-    return args.handler(args)
+        return EXIT_BAD_INPUT
+    try:
+        return args.handler(args)
+    except ValueError as error:
+        if getattr(args, "debug", False):
+            traceback.print_exc()
+        print(f"sb3-road {args.command}: error: {_one_line(error)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print(f"sb3-road {args.command}: interrupted; nothing was written to the output folder.", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

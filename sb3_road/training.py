@@ -199,7 +199,7 @@ class EvalAndProgressCallback(BaseCallback):
             self.bar.update(step - self._start - self.bar.n)
             if step % 100 == 0:
                 self._update_postfix()
-        if self.eval_every > 0 and step - max(self._last_eval_step, 0) >= self.eval_every:
+        if self.eval_every > 0 and step % self.eval_every == 0 and step != self._last_eval_step:
             self.evaluate()
         return True
 
@@ -241,6 +241,19 @@ def _merge_progress(old_path: str, new_path: str) -> None:
         writer.writeheader()
         for _, rows in tables:
             writer.writerows(rows)
+
+
+def _read_evaluations(path: str) -> list[tuple[int, float, float]]:
+    """The ``(step, normalized score, mean return)`` rows of an earlier progress.csv."""
+    evaluations = []
+    with open(path, newline="") as file:
+        for row in csv.DictReader(file):
+            if row.get("eval/mean_reward") not in (None, "") and row.get("time/total_timesteps") not in (None, ""):
+                score = row.get("eval/normalized_score")
+                evaluations.append(
+                    (int(float(row["time/total_timesteps"])), float(score) if score else math.nan, float(row["eval/mean_reward"]))
+                )
+    return evaluations
 
 
 def _staging_dir(out: str) -> str:
@@ -361,6 +374,8 @@ def _run_in(
     model.set_logger(configure(staging, _log_formats()))
 
     result = RunResult(out=staging, config=resolved, dataset_size=len(info.dataset))
+    if resuming:
+        result.evaluations = _read_evaluations(os.path.join(staging, "progress.previous.csv"))
     evaluator = Evaluator(info, resolved["eval_episodes"], resolved["seed"])
     try:
         done_offline = int(getattr(model, "_n_offline_updates", 0))
