@@ -413,9 +413,7 @@ def mixing_from_spec(spec: str, seed: int | None = None) -> tuple[Any, str]:
 
     try:
         result = _call_with_optional_seed(parse_mixing_spec, spec, seed)
-    except ValueError:
-        raise
-    except (TypeError, KeyError) as error:
+    except (ValueError, TypeError, KeyError) as error:
         raise ValueError(f"Bad mixing spec {spec!r}: {error}") from error
     if isinstance(result, tuple):
         strategy, mode = result

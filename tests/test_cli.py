@@ -1,0 +1,185 @@
+import csv
+import os
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+import yaml
+from conftest import PointEnv, make_point_dataset
+
+from sb3_road import CalQL
+from sb3_road.cli import main
+
+th.set_num_threads(1)
+
+ENV_ID = "sb3_road_test/Point-v0"
+if ENV_ID not in gym.registry:
+    gym.register(ENV_ID, entry_point=PointEnv)
+
+TINY = [
+    "-p", "batch_size=16",
+    "-p", "cql_n_actions=2",
+    "-p", "policy_kwargs={net_arch: {pi: [16, 16], qf: [16, 16]}}",
+]  # fmt: skip
+
+
+@pytest.fixture
+def npz_dataset(tmp_path):
+    dataset = make_point_dataset(n_episodes=10)
+    path = str(tmp_path / "point.npz")
+    arrays = {name: getattr(dataset, name) for name in ("observations", "actions", "rewards", "terminals", "timeouts")}
+    np.savez(path, next_observations=dataset.next_observations, ref_min_score=0.0, ref_max_score=1.0, **arrays)
+    return path
+
+
+def read_progress(run_dir):
+    with open(os.path.join(run_dir, "progress.csv"), newline="") as file:
+        return list(csv.DictReader(file))
+
+
+def evaluations(rows):
+    return [(int(float(r["time/total_timesteps"])), float(r["eval/normalized_score"])) for r in rows if r["eval/normalized_score"]]
+
+
+def train_args(dataset, out, *extra):
+    return [
+        "train", "--env", ENV_ID, "--dataset", dataset, "--mixing", "road", "--offline-steps", "20", "--online-steps", "100",
+        "--eval-every", "50", "--eval-episodes", "2", "--seed", "1", "--out", str(out), "--no-progress",
+        "-p", "mixing_kwargs={update_every_steps: 20, reward: return}", *TINY, *extra,
+    ]  # fmt: skip
+
+
+def test_train_writes_the_run_folder(tmp_path, npz_dataset, capsys):
+    out = tmp_path / "runs" / "road"
+    assert main(train_args(npz_dataset, out)) == 0
+    summary = capsys.readouterr().out
+    assert str(out) in summary and "mixing road" in summary and "normalized" in summary
+    assert {"config.yml", "progress.csv", "mixing_history.csv", "mixing_state.json", "model.zip", "summary.yml"} <= set(
+        os.listdir(out)
+    )
+    assert any(name.startswith("events.out.tfevents") for name in os.listdir(out))
+    assert not [name for name in os.listdir(tmp_path / "runs") if name.startswith(".")]  # no staging folder left
+    config = yaml.safe_load((out / "config.yml").read_text())
+    assert (config["env"], config["algo"], config["mixing"], config["seed"]) == (ENV_ID, "calql", "road", 1)
+    assert (config["offline_steps"], config["online_steps"], config["batch_size"]) == (20, 100, 16)
+    assert config["dataset"] == npz_dataset
+    rows = read_progress(out)
+    assert [step for step, _ in evaluations(rows)] == [0, 50, 100]
+    assert all(0.0 <= score <= 1.0 for _, score in evaluations(rows))
+    assert any(r.get("road/mixing_ratio") for r in rows)
+    assert any(r.get("train/cql_loss") for r in rows)
+    with open(out / "mixing_history.csv", newline="") as file:
+        history = list(csv.DictReader(file))
+    assert [int(r["step"]) for r in history] == [20, 40, 60, 80, 100]
+    assert all(float(r["m"]) in (0.1, 0.2, 0.3, 0.4, 0.5) for r in history)
+    model = CalQL.load(out / "model.zip", env=PointEnv())
+    assert model.num_timesteps == 100 and model._n_offline_updates == 20
+
+
+def test_resume_continues_the_run(tmp_path, npz_dataset, capsys):
+    out = tmp_path / "run"
+    assert main(train_args(npz_dataset, out)) == 0
+    assert main(["train", "--resume", str(out), "--online-steps", "150", "--no-progress"]) == 0
+    rows = read_progress(out)
+    assert [step for step, _ in evaluations(rows)] == [0, 50, 100, 150]
+    with open(out / "mixing_history.csv", newline="") as file:
+        assert [int(r["step"]) for r in csv.DictReader(file)] == [20, 40, 60, 80, 100, 120, 140]
+    model = CalQL.load(out / "model.zip", env=PointEnv())
+    assert model.num_timesteps == 150 and model._n_offline_updates == 20  # no second pre-training
+    assert "4 evaluations" in capsys.readouterr().out
+
+
+def test_plot_command(tmp_path, npz_dataset):
+    for seed in ("1", "2"):
+        assert main(train_args(npz_dataset, tmp_path / "runs" / f"s{seed}", "--seed", seed)) == 0
+    figure = tmp_path / "curves.png"
+    assert main(["plot", str(tmp_path / "runs" / "*"), "--out", str(figure)]) == 0
+    assert figure.stat().st_size > 1000
+    with open(tmp_path / "curves.csv", newline="") as file:
+        rows = list(csv.DictReader(file))
+    assert [int(r["step"]) for r in rows] == [0, 50, 100] and {r["n_seeds"] for r in rows} == {"2"}
+    mixing = tmp_path / "mixing.png"
+    assert main(["plot", str(tmp_path / "runs"), "--out", str(mixing), "--kind", "mixing"]) == 0
+    assert mixing.stat().st_size > 1000
+
+
+def bad(capsys, argv):
+    code = main(argv)
+    err = capsys.readouterr().err.strip()
+    return code, err
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (["--env", "sb3_road_test/Piont-v0"], "Unknown environment 'sb3_road_test/Piont-v0'"),
+        (["--algo", "calq"], "Unknown algorithm 'calq'"),
+        (["--mixing", "rood"], "mixing strategy"),
+        (["--mixing", "fixed:1.5"], "Bad mixing spec 'fixed:1.5'"),
+        (["-p", "cql_min_q_wieght=5"], "did you mean 'cql_min_q_weight'"),
+        (["--env", "Pendulum-v1"], "does not match"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line(tmp_path, npz_dataset, capsys, change, message):
+    out = tmp_path / "out"
+    code, err = bad(capsys, [*train_args(npz_dataset, out), *change])
+    assert code == 2
+    assert len(err.splitlines()) == 1 and err.startswith("sb3-road train: error:") and message in err
+    assert "Traceback" not in err
+    assert not out.exists() and not [n for n in os.listdir(tmp_path) if n.startswith(".")]
+
+
+def test_more_bad_input(tmp_path, npz_dataset, capsys):
+    broken = tmp_path / "broken.yml"
+    broken.write_text("env: [unclosed\n")
+    code, err = bad(capsys, ["train", str(broken)])
+    assert code == 2 and "does not parse as YAML" in err and len(err.splitlines()) == 1
+    code, err = bad(capsys, ["train", "--resume", str(tmp_path)])
+    assert code == 2 and "is not a run folder" in err and "model.zip" in err
+    code, err = bad(capsys, ["train", "--resume", str(tmp_path / "nowhere")])
+    assert code == 2 and "no such folder" in err
+    code, err = bad(capsys, ["train", "--dataset", npz_dataset])
+    assert code == 2 and "--env" in err
+    (tmp_path / "taken").mkdir()
+    (tmp_path / "taken" / "file.txt").write_text("keep me")
+    code, err = bad(capsys, train_args(npz_dataset, tmp_path / "taken"))
+    assert code == 2 and "already exists" in err
+    assert os.listdir(tmp_path / "taken") == ["file.txt"]
+    code, err = bad(capsys, ["plot", str(tmp_path / "none*"), "--out", str(tmp_path / "x.png")])
+    assert code == 2 and "No run folder matches" in err
+    # --debug shows the traceback
+    code, err = bad(capsys, [*train_args(npz_dataset, tmp_path / "d"), "--algo", "calq", "--debug"])
+    assert code == 2 and "Traceback" in err
+
+
+def test_failed_run_leaves_nothing(tmp_path, npz_dataset, capsys):
+    # the dataset has no reference scores: the mixing callback refuses normalized rewards once learn() starts,
+    # after the staging folder was made and pre-training ran
+    dataset = make_point_dataset(n_episodes=5)
+    path = str(tmp_path / "norefs.npz")
+    arrays = {name: getattr(dataset, name) for name in ("observations", "actions", "rewards", "terminals", "timeouts")}
+    np.savez(path, **arrays)
+    out = tmp_path / "runs" / "failed"
+    code, err = bad(capsys, [*train_args(path, out), "-p", "mixing_kwargs={reward: normalized_return}"])
+    assert code == 2 and "reference scores" in err
+    assert not out.exists()
+    assert os.listdir(tmp_path / "runs") == []
+
+
+@pytest.mark.expensive
+def test_demo(tmp_path, capsys):
+    argv = ["demo", "--out", str(tmp_path / "demo"), "--dataset-steps", "600", "--offline-steps", "20"]
+    argv += ["--online-steps", "300", "--eval-every", "150", "--eval-episodes", "1", "--no-progress"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "road" in out and "fixed-0.5" in out and "curves.png" in out
+    for name in ("road", "fixed-0.5"):
+        assert os.path.isfile(tmp_path / "demo" / name / "model.zip")
+    with open(tmp_path / "demo" / "curves.csv", newline="") as file:
+        rows = list(csv.DictReader(file))
+    assert {r["method"] for r in rows} == {"road", "fixed:0.5"}
+    assert os.path.getsize(tmp_path / "demo" / "mixing.png") > 1000
+    # a second demo reuses the dataset
+    assert main([*argv[:2], str(tmp_path / "demo2"), *argv[3:]]) == 0
+    assert "reused" in capsys.readouterr().out
