@@ -94,7 +94,9 @@ def algorithm_class(name: str) -> type:
     try:
         return getattr(importlib.import_module(module), cls)
     except ImportError as error:  # pragma: no cover - depends on the install
-        raise ValueError(f"Algorithm {name!r} needs the package {module!r}: pip install 'sb3_road[extra]' ({error}).") from error
+        raise ValueError(
+            f"Algorithm {name!r} needs the package {module!r}: pip install 'sb3_road[extra]' ({error})."
+        ) from error
 
 
 def algorithm_arguments(cls: type) -> set[str]:
@@ -254,7 +256,9 @@ def normalize_config(config: dict[str, Any]) -> dict[str, Any]:
             config[key] = _restricted_eval(config[key], key)
     buffer_class = config.pop("replay_buffer_class", None)
     if buffer_class is not None and getattr(buffer_class, "__name__", buffer_class) != "MixedReplayBuffer":
-        raise ValueError(f"replay_buffer_class must be MixedReplayBuffer (the offline data lives there), not {buffer_class!r}.")
+        raise ValueError(
+            f"replay_buffer_class must be MixedReplayBuffer (the offline data lives there), not {buffer_class!r}."
+        )
     buffer_kwargs = dict(config.pop("replay_buffer_kwargs", None) or {})
     for buffer_key, key in (("dataset", "dataset"), ("offline_fraction", "offline_fraction")):
         if buffer_key in buffer_kwargs:
@@ -277,9 +281,7 @@ def normalize_config(config: dict[str, Any]) -> dict[str, Any]:
         if key in RESERVED and key not in RUN_DEFAULTS:
             raise ValueError(f"The key {key!r} is set by the run itself; remove it from the configuration.")
         if key not in allowed:
-            raise ValueError(
-                f"Unknown configuration key {key!r}{_suggest(key, allowed)} for algorithm {config['algo']!r}."
-            )
+            raise ValueError(f"Unknown configuration key {key!r}{_suggest(key, allowed)} for algorithm {config['algo']!r}.")
     for key in ("offline_steps", "online_steps", "eval_every", "eval_episodes", "checkpoint_every", "seed"):
         value = config[key]
         if isinstance(value, float) and value.is_integer():
@@ -307,7 +309,7 @@ def _read_zoo_callbacks(config: dict[str, Any]) -> None:
     if entries is None:
         return
     for entry in entries if isinstance(entries, list) else [entries]:
-        name, kwargs = (next(iter(entry.items())) if isinstance(entry, dict) else (entry, {}))
+        name, kwargs = next(iter(entry.items())) if isinstance(entry, dict) else (entry, {})
         if name != ZOO_MIXING_CALLBACK:
             warnings.warn(f"sb3-road train ignores the rl-zoo3 callback {name!r}; only {ZOO_MIXING_CALLBACK} is read.")
             continue

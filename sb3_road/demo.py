@@ -83,7 +83,9 @@ def run_demo(args: argparse.Namespace) -> dict[str, Any]:
     results = {}
     for name, spec in DEMO_METHODS.items():
         print(f"\n=== Cal-QL + {spec} ===")
-        results[name] = train_run({**base, "dataset": dataset_id, "mixing": spec}, out=os.path.join(out, name), progress_bar=progress_bar)
+        results[name] = train_run(
+            {**base, "dataset": dataset_id, "mixing": spec}, out=os.path.join(out, name), progress_bar=progress_bar
+        )
         print(format_summary(results[name]))
     run_dirs = [results[name].out for name in DEMO_METHODS]
     figures = [os.path.join(out, "curves.png"), os.path.join(out, "mixing.png")]

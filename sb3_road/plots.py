@@ -209,7 +209,7 @@ def curve_statistics(runs: list[Run]) -> list[list[Any]]:
             grid = np.unique(np.concatenate([s for s, _ in curves]))
             grid = grid[(grid >= low) & (grid <= high)]
             values = np.stack([np.interp(grid, s, v) for s, v in curves])
-            for step, mean, std in zip(grid, values.mean(axis=0), values.std(axis=0)):
+            for step, mean, std in zip(grid, values.mean(axis=0), values.std(axis=0), strict=True):
                 rows.append([task, method, int(step), float(mean), float(std), len(curves)])
     return rows
 
@@ -228,7 +228,7 @@ def plot_curves(runs: list[Run], out: str) -> str:
         raise ValueError(f"No evaluations ({SCORE_KEY}) in the runs' progress.csv: nothing to plot.")
     tasks = sorted({row[0] for row in rows})
     figure, axes = _figure(len(tasks))
-    for axis, task in zip(axes, tasks):
+    for axis, task in zip(axes, tasks, strict=True):
         for method in sorted({row[1] for row in rows if row[0] == task}):
             data = np.array([row[2:5] for row in rows if row[0] == task and row[1] == method], dtype=np.float64)
             axis.plot(data[:, 0], data[:, 1], label=method)
@@ -268,7 +268,7 @@ def mixing_statistics(runs: list[Run]) -> list[list[Any]]:
                 index = np.searchsorted(steps, grid, side="right") - 1
                 values.append(ratios[index])
             stacked = np.stack(values)
-            for step, mean, std in zip(grid, stacked.mean(axis=0), stacked.std(axis=0)):
+            for step, mean, std in zip(grid, stacked.mean(axis=0), stacked.std(axis=0), strict=True):
                 rows.append([task, method, int(step), float(mean), float(std), len(histories)])
     return rows
 
@@ -286,7 +286,7 @@ def plot_mixing(runs: list[Run], out: str) -> str:
         raise ValueError("No mixing_history.csv with rows in the runs: nothing to plot (fixed-ratio runs have none).")
     tasks = sorted({row[0] for row in rows})
     figure, axes = _figure(len(tasks))
-    for axis, task in zip(axes, tasks):
+    for axis, task in zip(axes, tasks, strict=True):
         for method in sorted({row[1] for row in rows if row[0] == task}):
             data = np.array([row[2:5] for row in rows if row[0] == task and row[1] == method], dtype=np.float64)
             axis.step(data[:, 0], data[:, 1], where="post", label=method)
@@ -358,7 +358,7 @@ def plot_sensitivity(runs: list[Run], out: str) -> str:
         raise ValueError("No run with a UCB mixing spec (e.g. road:c=0.5) and an evaluation: nothing to plot.")
     tasks = sorted({row[0] for row in rows})
     figure, axes = _figure(len(tasks))
-    for axis, task in zip(axes, tasks):
+    for axis, task in zip(axes, tasks, strict=True):
         for algo in sorted({row[1] for row in rows if row[0] == task}):
             data = np.array([row[2:5] for row in rows if row[0] == task and row[1] == algo], dtype=np.float64)
             axis.errorbar(data[:, 0], data[:, 1], yerr=data[:, 2], marker="o", capsize=3, label=algo)
@@ -465,7 +465,7 @@ def plot_aggregate(runs: list[Run], out: str, reps: int = 2000, seed: int = 0) -
     rows, improvement_rows = aggregate_statistics(runs, reps=reps, seed=seed)
     methods = sorted({row[0] for row in rows})
     figure, axes = _figure(3 if improvement_rows else 2, width=4.0, height=0.5 + 0.45 * max(len(methods), 2))
-    for axis, metric in zip(axes, ("IQM", "mean")):
+    for axis, metric in zip(axes[:2], ("IQM", "mean"), strict=True):
         data = [row for row in rows if row[1] == metric]
         for position, row in enumerate(data):
             axis.plot([row[3], row[4]], [position, position], linewidth=6, alpha=0.5)

@@ -251,7 +251,11 @@ def _read_evaluations(path: str) -> list[tuple[int, float, float]]:
             if row.get("eval/mean_reward") not in (None, "") and row.get("time/total_timesteps") not in (None, ""):
                 score = row.get("eval/normalized_score")
                 evaluations.append(
-                    (int(float(row["time/total_timesteps"])), float(score) if score else math.nan, float(row["eval/mean_reward"]))
+                    (
+                        int(float(row["time/total_timesteps"])),
+                        float(score) if score else math.nan,
+                        float(row["eval/mean_reward"]),
+                    )
                 )
     return evaluations
 
@@ -456,7 +460,7 @@ def format_summary(result: RunResult) -> str:
     if result.mixing_history:
         ratios = [m for _, m, _ in result.mixing_history]
         values, counts = np.unique(np.round(ratios, 3), return_counts=True)
-        share = ", ".join(f"{v:g}: {c}" for v, c in zip(values, counts))
+        share = ", ".join(f"{v:g}: {c}" for v, c in zip(values, counts, strict=True))
         lines.append(f"mixing ratio   last {ratios[-1]:g}; choices {share}")
     lines.append(f"wall time      {result.wall_time:.1f} s")
     lines.append("files          config.yml progress.csv mixing_history.csv model.zip summary.yml (+ TensorBoard events)")

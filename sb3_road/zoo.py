@@ -44,7 +44,7 @@ class MixingSpecCallback(MixingCallback):
     def __init__(self, spec: str = "road", seed: int | None = None, **kwargs: Any) -> None:
         from sb3_road.mixing import parse_mixing_spec
 
-        strategy, mode = parse_mixing_spec(spec, seed=seed)
+        strategy, _ = parse_mixing_spec(spec, seed=seed)
         if strategy is None:
             raise ValueError(
                 f"The mixing spec {spec!r} is the Buffer baseline, a buffer mode: drop the callback and put "

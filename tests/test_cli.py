@@ -39,7 +39,9 @@ def read_progress(run_dir):
 
 
 def evaluations(rows):
-    return [(int(float(r["time/total_timesteps"])), float(r["eval/normalized_score"])) for r in rows if r["eval/normalized_score"]]
+    return [
+        (int(float(r["time/total_timesteps"])), float(r["eval/normalized_score"])) for r in rows if r["eval/normalized_score"]
+    ]
 
 
 def train_args(dataset, out, *extra):

@@ -68,8 +68,7 @@ def same_weights(model_a, model_b) -> bool:
 
 def test_yaml_zoo_layout_gives_the_python_api_model(tmp_path, npz_dataset):
     zoo_file = tmp_path / "calql.yml"
-    zoo_file.write_text(
-        f"""
+    zoo_file.write_text(f"""
 {ENV_ID}:
   policy: MlpPolicy
   n_timesteps: 50
@@ -88,8 +87,7 @@ def test_yaml_zoo_layout_gives_the_python_api_model(tmp_path, npz_dataset):
         spec: road:c=0.5
 Other-v0:
   policy: MlpPolicy
-"""
-    )
+""")
     yaml_model, yaml_callbacks, yaml_info = build_model(str(zoo_file), env_id=ENV_ID)
     dict_model, dict_callbacks, dict_info = build_model(tiny(npz_dataset))
     # the plain Python API, by hand
@@ -192,7 +190,9 @@ def test_offline_steps_need_an_offline_algorithm():
 
 
 def test_bad_build_inputs(tmp_path, npz_dataset):
-    with pytest.raises(ValueError, match="Unknown environment 'sb3_road_test/Piont-v0'.*did you mean 'sb3_road_test/Point-v0'"):
+    with pytest.raises(
+        ValueError, match=r"Unknown environment 'sb3_road_test/Piont-v0'.*did you mean 'sb3_road_test/Point-v0'"
+    ):
         build_model(tiny(npz_dataset, env="sb3_road_test/Piont-v0"))
     with pytest.raises(ValueError, match="mixing strategy"):
         build_model(tiny(npz_dataset, mixing="rood"))

@@ -28,8 +28,7 @@ def zoo_config(tmp_path):
     arrays = {name: getattr(dataset, name) for name in ("observations", "actions", "rewards", "terminals", "timeouts")}
     np.savez(path, next_observations=dataset.next_observations, ref_min_score=0.0, ref_max_score=1.0, **arrays)
     config = tmp_path / "calql.yml"
-    config.write_text(
-        f"""
+    config.write_text(f"""
 {ENV_ID}:
   policy: MlpPolicy
   n_timesteps: 60
@@ -45,8 +44,7 @@ def zoo_config(tmp_path):
         spec: road:c=0.5
         update_every_steps: 20
         reward: return
-"""
-    )
+""")
     return str(config)
 
 
