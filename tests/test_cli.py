@@ -54,7 +54,7 @@ def train_args(dataset, out, *extra):
 
 def test_train_writes_the_run_folder(tmp_path, npz_dataset, capsys):
     out = tmp_path / "runs" / "road"
-    assert main(train_args(npz_dataset, out)) == 0
+    assert main([*train_args(npz_dataset, out), "-p", "checkpoint_every=50"]) == 0
     summary = capsys.readouterr().out
     assert str(out) in summary and "mixing road" in summary and "normalized" in summary
     assert {"config.yml", "progress.csv", "mixing_history.csv", "mixing_state.json", "model.zip", "summary.yml"} <= set(
@@ -77,6 +77,36 @@ def test_train_writes_the_run_folder(tmp_path, npz_dataset, capsys):
     assert all(float(r["m"]) in (0.1, 0.2, 0.3, 0.4, 0.5) for r in history)
     model = CalQL.load(out / "model.zip", env=PointEnv())
     assert model.num_timesteps == 100 and model._n_offline_updates == 20
+    assert sorted(os.listdir(out / "checkpoints")) == ["model_100_steps.zip", "model_50_steps.zip"]
+
+
+def test_train_from_an_rl_zoo3_file(tmp_path, npz_dataset, capsys):
+    zoo_file = tmp_path / "zoo.yml"
+    zoo_file.write_text(f"""
+{ENV_ID}:
+  policy: MlpPolicy
+  n_timesteps: 40
+  offline_steps: 10
+  batch_size: 16
+  cql_n_actions: 2
+  policy_kwargs: "dict(net_arch=[16, 16])"
+  replay_buffer_class: MixedReplayBuffer
+  replay_buffer_kwargs: "dict(dataset='{npz_dataset}', offline_fraction=0.5)"
+  callback:
+    - sb3_road.zoo.MixingSpecCallback:
+        spec: road
+        update_every_steps: 20
+""")
+    out = tmp_path / "run"
+    argv = ["train", str(zoo_file), "--env", ENV_ID, "--mixing", "fixed:0.2", "--eval-every", "20", "--eval-episodes", "1"]
+    assert main([*argv, "--out", str(out), "--no-progress"]) == 0
+    config = yaml.safe_load((out / "config.yml").read_text())
+    # the command line replaced the file's mixing spec; the callback's other arguments stayed
+    assert config["mixing"] == "fixed:0.2" and config["mixing_kwargs"] == {"update_every_steps": 20}
+    assert (config["online_steps"], config["offline_steps"], config["dataset"]) == (40, 10, npz_dataset)
+    assert [step for step, _ in evaluations(read_progress(out))] == [0, 20, 40]
+    with open(out / "mixing_history.csv", newline="") as file:
+        assert [float(r["m"]) for r in csv.DictReader(file)] == [0.2, 0.2]
 
 
 def test_resume_continues_the_run(tmp_path, npz_dataset, capsys):
