@@ -191,7 +191,7 @@ class EvalAndProgressCallback(BaseCallback):
         if self.progress_bar:
             from tqdm.auto import tqdm
 
-            self.bar = tqdm(total=self.total, desc="online fine-tuning", unit="step", dynamic_ncols=True)
+            self.bar = tqdm(total=self.total, desc="online fine-tuning", unit="step", dynamic_ncols=True, mininterval=0.5)
 
     def _on_step(self) -> bool:
         step = int(self.model.num_timesteps)

@@ -127,5 +127,9 @@ def test_import_is_light():
     import subprocess
     import sys
 
-    code = "import sys, sb3_road.plots; assert 'matplotlib' not in sys.modules and 'rliable' not in sys.modules"
+    code = (
+        "import sys, sb3_road.plots, sb3_road.cli, sb3_road.config, sb3_road.training; "
+        "heavy = [m for m in ('matplotlib', 'rliable', 'rl_zoo3', 'minari', 'gymnasium_robotics') if m in sys.modules]; "
+        "assert not heavy, heavy"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, env={**os.environ, "PYTHONPATH": os.getcwd()})
