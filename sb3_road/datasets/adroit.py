@@ -26,12 +26,13 @@ def _load_npz(path: str, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
         raise ValueError(f"Missing data file {path}: pass --data-dir pointing at the hand_dapg folder (see its README)")
     try:
         with np.load(path, allow_pickle=False) as data:
-            missing = [key for key in keys if key not in data.files]
-            if missing:
-                raise ValueError(f"Corrupt or wrong data file {path}: missing arrays {missing}; restore it from hand_dapg")
-            return {key: np.asarray(data[key]) for key in data.files}
-    except (OSError, zipfile.BadZipFile, EOFError) as error:
+            arrays = {key: np.asarray(data[key]) for key in data.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
         raise ValueError(f"Corrupt data file {path} ({error}); restore it from the hand_dapg folder") from error
+    missing = [key for key in keys if key not in arrays]
+    if missing:
+        raise ValueError(f"Corrupt or wrong data file {path}: missing arrays {missing}; restore it from hand_dapg")
+    return arrays
 
 
 class DAPGPolicy:

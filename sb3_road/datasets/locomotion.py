@@ -47,7 +47,9 @@ def random_episodes(num_steps: int, seed: int, progress: Any = None) -> list[Epi
     return episodes
 
 
-def sac_replay_episodes(num_steps: int, seed: int, progress: Any = None) -> tuple[list[Episode], float]:
+def sac_replay_episodes(
+    num_steps: int, seed: int, progress: Any = None, learning_starts: int | None = None
+) -> tuple[list[Episode], float]:
     """
     Medium-replay-like data: everything a short SAC run (SB3, 64-64 networks, 1 gradient step per env step)
     put in its replay buffer, in order, split into episodes. Like D4RL's medium-replay, it goes from random
@@ -56,8 +58,10 @@ def sac_replay_episodes(num_steps: int, seed: int, progress: Any = None) -> tupl
     :param num_steps: environment steps of the SAC run (= transitions of the dataset)
     :param seed: seed of SAC and the environment
     :param progress: callable ``progress(n)`` told of each ``n`` new steps, or None
+    :param learning_starts: random steps before SAC trains (default: a tenth of the run, at most 1000)
     :return: episodes, and the mean return of the run's last complete episodes (up to 5)
     """
+    import torch
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -72,14 +76,20 @@ def sac_replay_episodes(num_steps: int, seed: int, progress: Any = None) -> tupl
         "MlpPolicy",
         env,
         buffer_size=num_steps + 1,
-        learning_starts=min(1000, max(num_steps // 10, 1)),
+        learning_starts=min(1000, max(num_steps // 10, 1)) if learning_starts is None else learning_starts,
         batch_size=128,
         policy_kwargs=dict(net_arch=[64, 64]),
         seed=seed,
         device="cpu",
         verbose=0,
     )
-    model.learn(num_steps, callback=_Progress())
+    # small networks on a shared CPU: one thread is faster than several fighting for the cores
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        model.learn(num_steps, callback=_Progress())
+    finally:
+        torch.set_num_threads(threads)
     buffer = model.replay_buffer
     size = buffer.size()
     obs = buffer.observations[:size, 0]
