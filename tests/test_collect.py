@@ -74,14 +74,16 @@ def test_collect_loads_back(task, steps, data_dir, capsys):
     assert metadata["ref_min_score"] == built.ref_min_score
     assert metadata["ref_max_score"] == built.ref_max_score
     assert "seed 1" in metadata["description"].lower() or task == "door-human"
-    for loaded, made in zip(episodes, built.episodes):
+    for loaded, made in zip(episodes, built.episodes, strict=True):
         np.testing.assert_allclose(loaded.rewards, made.rewards)
         np.testing.assert_allclose(loaded.actions, made.actions, rtol=1e-6)
         np.testing.assert_array_equal(loaded.terminations, made.terminations)
         np.testing.assert_array_equal(loaded.truncations, made.truncations)
         assert loaded.terminations[-1] or loaded.truncations[-1]
         assert dataset.observation_space.contains(
-            gym.spaces.utils.unflatten(dataset.observation_space, gym.spaces.flatten(dataset.observation_space, _first(loaded.observations)))
+            gym.spaces.utils.unflatten(
+                dataset.observation_space, gym.spaces.flatten(dataset.observation_space, _first(loaded.observations))
+            )
         )
     if task.startswith(("door", "pen", "relocate")):
         # binary reward: 1 only at a terminal success step
@@ -168,6 +170,21 @@ def test_d4rl_like_dict_datasets_through_offline_dataset(kind):
     dataset_id = f"test/{kind}-like-v0"
     write_minari_dataset(
         dataset_id, [episode], raw_env.observation_space, raw_env.action_space, 0.0, 1.0, f"{kind}-like test data"
+    )
+    # the same structure with an evaluation env recorded, as Minari's D4RL datasets have
+    write_minari_dataset(
+        f"test/{kind}-like-eval-v0",
+        [episode],
+        raw_env.observation_space,
+        raw_env.action_space,
+        0.0,
+        1.0,
+        "x",
+        eval_env=eval_id,
+    )
+    assert (
+        datasets.OfflineDataset.from_minari(f"test/{kind}-like-eval-v0").observations.shape[1]
+        == gym.make(eval_id).observation_space.shape[0]
     )
     ds = datasets.OfflineDataset.from_minari(dataset_id)
     eval_env = gym.make(eval_id)
@@ -271,7 +288,7 @@ def test_door_human_rewards_from_success_rule(data_dir):
     demos = load_door_demos(data_dir)
     episodes = door_human_episodes(data_dir)
     assert len(demos) == len(episodes) == 25
-    for demo, ep in zip(demos, episodes):
+    for demo, ep in zip(demos, episodes, strict=True):
         opened = door_success_from_observation(demo["observations"][1:])
         assert ep.success == bool(opened.any())
         if ep.success:
@@ -289,7 +306,14 @@ def test_low_quality_variants():
         rewards[-1] = float(success)
         terms = np.zeros(length, dtype=bool)
         terms[-1] = success
-        return Episode(np.zeros((length + 1, 2)), np.zeros((length, 1)), rewards, terms, ~terms & (np.arange(length) == length - 1), success)
+        return Episode(
+            np.zeros((length + 1, 2)),
+            np.zeros((length, 1)),
+            rewards,
+            terms,
+            ~terms & (np.arange(length) == length - 1),
+            success,
+        )
 
     episodes = [ep(10, True), ep(50, True), ep(20, False), ep(30, True)]
     low = low_quality(episodes, "quantile", quantile=0.75)

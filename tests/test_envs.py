@@ -33,7 +33,7 @@ def test_env_reset_step(env_id):
     assert env.observation_space.shape == (gym.spaces.flatdim(raw_space),)
     env.action_space.seed(0)
     for _ in range(3):
-        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        obs, reward, _, _, info = env.step(env.action_space.sample())
         assert env.observation_space.contains(obs)
         assert "is_success" in info
         if "kitchen" not in env_id:
@@ -71,7 +71,7 @@ def test_maze_eval_fixed_start_goal(maze):
 
     env = gym.make(maze_env_id("point", maze))
     unwrapped = env.unwrapped
-    (start_cell, goal_cell) = EVAL_CELLS[maze]
+    start_cell, goal_cell = EVAL_CELLS[maze]
     for seed in range(3):
         obs, _ = env.reset(seed=seed)
         raw = gym.spaces.unflatten(unwrapped.observation_space, obs)

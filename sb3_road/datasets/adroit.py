@@ -77,10 +77,8 @@ def load_door_demos(data_dir: str) -> list[dict[str, np.ndarray]]:
         raise ValueError(f"Corrupt {DEMO_FILE}: episode_lengths do not add up to the number of steps")
     ends = np.cumsum(lengths)
     starts = ends - lengths
-    return [
-        {key: data[key][start:end] for key in ("observations", "actions", "rewards")}
-        for start, end in zip(starts, ends)
-    ]
+    keys = ("observations", "actions", "rewards")
+    return [{key: data[key][start:end] for key in keys} for start, end in zip(starts, ends, strict=True)]
 
 
 def door_human_episodes(data_dir: str, max_steps: int | None = None) -> list[Episode]:

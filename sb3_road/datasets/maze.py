@@ -33,7 +33,9 @@ class QIterationPlanner:
         self.layout = np.asarray(layout)
         self.gamma = gamma
         self.num_iterations = num_iterations
-        self.cells = [(i, j) for i in range(self.layout.shape[0]) for j in range(self.layout.shape[1]) if self.layout[i, j] == 0]
+        self.cells = [
+            (i, j) for i in range(self.layout.shape[0]) for j in range(self.layout.shape[1]) if self.layout[i, j] == 0
+        ]
         self.index = {cell: k for k, cell in enumerate(self.cells)}
         # next cell of each (cell, move); a move into a wall stays in place
         self.transitions = np.zeros((len(self.cells), len(self.MOVES)), dtype=np.int64)
@@ -151,7 +153,9 @@ def collect_pointmaze(
         goal_cell = goal_cells[rng.integers(len(goal_cells))]
         start_choices = [cell for cell in free_cells if cell != goal_cell]
         start_cell = start_choices[rng.integers(len(start_choices))]
-        obs, _ = env.reset(seed=seed * 100_003 + episode_index, options={"goal_cell": np.array(goal_cell), "reset_cell": np.array(start_cell)})
+        obs, _ = env.reset(
+            seed=seed * 100_003 + episode_index, options={"goal_cell": np.array(goal_cell), "reset_cell": np.array(start_cell)}
+        )
         episode_index += 1
         observations, actions, rewards = [obs], [], []
         length = min(max_steps, num_steps - steps)
@@ -164,14 +168,18 @@ def collect_pointmaze(
             rewards.append(float(reward))
             if info["success"]:
                 # a new goal, seen from the next observation on
-                choices = [cell for cell in goal_cells if cell != tuple(env.unwrapped.maze.cell_xy_to_rowcol(obs["achieved_goal"]))]
+                choices = [
+                    cell for cell in goal_cells if cell != tuple(env.unwrapped.maze.cell_xy_to_rowcol(obs["achieved_goal"]))
+                ]
                 env.unwrapped.goal = _cell_goal(env, choices[rng.integers(len(choices))])
                 env.unwrapped.update_target_site_pos()
             observations.append(obs)
         truncations = [False] * length
         truncations[-1] = True
         episodes.append(
-            make_episode(observations, actions, rewards, [False] * length, truncations, success=bool(np.any(np.asarray(rewards) > 0)))
+            make_episode(
+                observations, actions, rewards, [False] * length, truncations, success=bool(np.any(np.asarray(rewards) > 0))
+            )
         )
         steps += length
         if progress is not None:

@@ -54,7 +54,9 @@ def _pointmaze(maze: str, variant: str) -> Callable[..., BuiltDataset]:
         from sb3_road.envs import maze_env_id
 
         episodes, env = collect_pointmaze(maze, steps, seed=seed, variant=variant, progress=progress)
-        goals = "uniformly random goals" if variant == "diverse" else "goals among a few hand-picked cells (never the eval goal)"
+        goals = (
+            "uniformly random goals" if variant == "diverse" else "goals among a few hand-picked cells (never the eval goal)"
+        )
         description = (
             f"PointMaze {maze}, {variant}: Q-iteration planner over the maze cells gives waypoints, a PD controller "
             f"(p=10, d=-1) tracks them, Gaussian action noise 0.5; random starts, {goals}, a new goal each time one is "
@@ -216,8 +218,7 @@ def _halfcheetah(kind: str) -> Callable[..., BuiltDataset]:
             action_space=env.action_space,
             ref_min_score=ref_min,
             ref_max_score=ref_max,
-            description=how
-            + f" {s['episodes']} episodes, {s['steps']} transitions, mean return {s['mean_return']:.1f}. "
+            description=how + f" {s['episodes']} episodes, {s['steps']} transitions, mean return {s['mean_return']:.1f}. "
             "Reference scores are D4RL's halfcheetah ones.",
             env_spec=spec,
             eval_env=locomotion.HALFCHEETAH_ID,
@@ -231,15 +232,22 @@ def _halfcheetah(kind: str) -> Callable[..., BuiltDataset]:
 
 def _all_tasks() -> dict[str, CollectTask]:
     tasks = [
-        *(CollectTask(f"pointmaze-{maze}-{variant}", _pointmaze(maze, variant), 200_000)
-          for maze in ("umaze", "medium", "large") for variant in ("diverse", "play")),
+        *(
+            CollectTask(f"pointmaze-{maze}-{variant}", _pointmaze(maze, variant), 200_000)
+            for maze in ("umaze", "medium", "large")
+            for variant in ("diverse", "play")
+        ),
         CollectTask("door-human", _door_human, 10_000, needs_data=True),
         *(CollectTask(f"{task}-expert", _expert(task), 20_000, needs_data=True) for task in ("door", "pen", "relocate")),
         *(CollectTask(f"{task}-cloned", _cloned(task), 20_000, needs_data=True) for task in ("door", "pen", "relocate")),
-        *(CollectTask(f"{task}-cloned-low", _cloned(task, "quantile"), 20_000, needs_data=True)
-          for task in ("door", "pen", "relocate")),
-        *(CollectTask(f"{task}-cloned-zero", _cloned(task, "zero"), 20_000, needs_data=True)
-          for task in ("door", "pen", "relocate")),
+        *(
+            CollectTask(f"{task}-cloned-low", _cloned(task, "quantile"), 20_000, needs_data=True)
+            for task in ("door", "pen", "relocate")
+        ),
+        *(
+            CollectTask(f"{task}-cloned-zero", _cloned(task, "zero"), 20_000, needs_data=True)
+            for task in ("door", "pen", "relocate")
+        ),
         CollectTask("halfcheetah-random", _halfcheetah("random"), 100_000),
         CollectTask("halfcheetah-medium-replay", _halfcheetah("medium-replay"), 20_000),
     ]

@@ -146,8 +146,8 @@ def write_minari_dataset(
     ]
     with warnings.catch_warnings():
         # minari nags about code_permalink / author_email, which a locally made dataset does not have
-        warnings.filterwarnings("ignore", message=".*(code_permalink|author_email).*", category=UserWarning)
-        return minari.create_dataset_from_buffers(
+        warnings.filterwarnings("ignore", message=".*(code_permalink|author_email|env_spec is None).*", category=UserWarning)
+        dataset = minari.create_dataset_from_buffers(
             dataset_id=dataset_id,
             buffer=buffers,
             env=env_spec,
@@ -160,6 +160,11 @@ def write_minari_dataset(
             ref_max_score=float(ref_max_score),
             description=description,
         )
+    if "ref_min_score" not in dataset.storage.metadata:
+        # minari only records reference scores next to an evaluation environment; keep them without one too
+        dataset.storage.update_metadata({"ref_min_score": float(ref_min_score), "ref_max_score": float(ref_max_score)})
+        dataset = minari.MinariDataset(dataset.storage.data_path)
+    return dataset
 
 
 def summarize(episodes: list[Episode]) -> dict[str, float]:

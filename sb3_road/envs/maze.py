@@ -60,7 +60,7 @@ def make_maze_env(agent: str, maze: str, maze_map: list[list[Any]] | None = None
     """
     The raw gymnasium-robotics maze environment (Dict observations, no time limit).
 
-    :param agent: ``"point"`` (PointMaze v3) or ``"ant"`` (AntMaze v4, the version of Minari's D4RL AntMaze datasets: 27-dim ant state)
+    :param agent: ``"point"`` (PointMaze v3) or ``"ant"`` (AntMaze v4, as Minari's D4RL AntMaze: 27-dim ant state)
     :param maze: ``"umaze"``, ``"medium"`` or ``"large"``
     :param maze_map: map to use instead of the evaluation map
     :param kwargs: passed to the environment (``reward_type``, ``continuing_task``, ``render_mode``, ...)
