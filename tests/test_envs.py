@@ -185,3 +185,14 @@ def test_normalized_scores():
         kitchen_score([5])
     with pytest.raises(ValueError, match="at least one"):
         success_rate([])
+
+
+def test_kitchen_mujoco_guard():
+    from sb3_road.envs.kitchen import check_mujoco_for_kitchen
+
+    check_mujoco_for_kitchen("3.11.0")
+    check_mujoco_for_kitchen("2.3.7")
+    with pytest.raises(ValueError, match="mujoco<3.12"):
+        check_mujoco_for_kitchen("3.12.0")
+    with pytest.raises(ValueError, match="get_joint_qpos"):
+        check_mujoco_for_kitchen("4.0.1")

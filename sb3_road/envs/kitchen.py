@@ -14,6 +14,25 @@ KITCHEN_MIXED_TASKS = ("microwave", "kettle", "bottom burner", "light switch")
 KITCHEN_MAX_EPISODE_STEPS = 280
 
 
+def check_mujoco_for_kitchen(version: str | None = None) -> None:
+    """
+    Fail early, with the fix, where gymnasium-robotics' kitchen would die in an ``AssertionError``.
+
+    :param version: mujoco version to check (default: the installed one)
+    """
+    if version is None:
+        import mujoco
+
+        version = mujoco.__version__
+    major_minor = tuple(int(part) for part in version.split(".")[:2] if part.isdigit())
+    if major_minor >= (3, 12):
+        raise ValueError(
+            f"FrankaKitchen-v1 does not run with mujoco {version}: gymnasium-robotics 1.4.2 compares a pybind11 enum "
+            "with np.int32 in mujoco_utils.get_joint_qpos, which mujoco >= 3.12 breaks. "
+            "Install mujoco<3.12 (pip install 'sb3_road[tasks]' pins it)."
+        )
+
+
 def make_kitchen_env(tasks_to_complete: tuple[str, ...] | list[str] = KITCHEN_COMPLETE_TASKS, **kwargs: Any) -> gym.Env:
     """
     The raw ``FrankaKitchen-v1`` environment (nested Dict observations, no time limit).
@@ -25,6 +44,7 @@ def make_kitchen_env(tasks_to_complete: tuple[str, ...] | list[str] = KITCHEN_CO
     :param kwargs: passed to the environment
     :return: the environment
     """
+    check_mujoco_for_kitchen()
     from gymnasium_robotics.envs.franka_kitchen.kitchen_env import KitchenEnv
 
     return KitchenEnv(tasks_to_complete=list(tasks_to_complete), **kwargs)
