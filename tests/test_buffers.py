@@ -102,7 +102,14 @@ def test_online_mc_returns_are_filled_when_the_episode_ends(point_dataset):
     _fill(buffer, 2, reward=2.0)
     assert np.isneginf(buffer.mc_returns[3:5, 0]).all()
     # a time-limited end is cut too
-    buffer.add(np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 2)), np.array([2.0]), np.array([True]), [{"TimeLimit.truncated": True}])
+    buffer.add(
+        np.zeros((1, 2)),
+        np.zeros((1, 2)),
+        np.zeros((1, 2)),
+        np.array([2.0]),
+        np.array([True]),
+        [{"TimeLimit.truncated": True}],
+    )
     np.testing.assert_allclose(buffer.mc_returns[3:6, 0], [3.5, 3.0, 2.0])
     assert buffer.dones[5, 0] == 1 and buffer.timeouts[5, 0] == 1
 

@@ -14,9 +14,7 @@ TINY = dict(net_arch=[8])
 
 def _model(cls, env, dataset, **kwargs):
     kwargs.setdefault("policy_kwargs", TINY)
-    return cls(
-        "MlpPolicy", env, replay_buffer_kwargs=dict(dataset=dataset), precision="fp32", seed=0, device="cpu", **kwargs
-    )
+    return cls("MlpPolicy", env, replay_buffer_kwargs=dict(dataset=dataset), precision="fp32", seed=0, device="cpu", **kwargs)
 
 
 def _manual_q(critic, obs, actions):
@@ -28,7 +26,9 @@ def _manual_q(critic, obs, actions):
     for e in range(critic.n_critics):
         for b in range(actions.shape[0]):
             for k in range(actions.shape[1]):
-                x = np.maximum(np.concatenate([obs[b], actions[b, k]]) @ first[e] + critic.input_bias.detach().numpy()[e, 0], 0)
+                x = np.maximum(
+                    np.concatenate([obs[b], actions[b, k]]) @ first[e] + critic.input_bias.detach().numpy()[e, 0], 0
+                )
                 for index, (w, bias) in enumerate(zip(weights, biases)):
                     x = x @ w[e] + bias[e, 0]
                     if index < len(weights) - 1:
@@ -94,7 +94,8 @@ def test_calql_bound_touches_only_the_policy_action_terms(point_env, point_datas
     # no bound (unfinished online episodes carry -inf): Cal-QL equals CQL
     no_bound = th.full((4, 1), -math.inf)
     np.testing.assert_allclose(
-        calql._conservative_penalty(*args, no_bound)[0].detach().numpy(), cql._conservative_penalty(*args, None)[0].detach().numpy()
+        calql._conservative_penalty(*args, no_bound)[0].detach().numpy(),
+        cql._conservative_penalty(*args, None)[0].detach().numpy(),
     )
     lower = np.array([1e3, -1e3, 0.0, 2.0], dtype=np.float32)
     difference, _, bound_rate = calql._conservative_penalty(*args, th.as_tensor(lower[:, None]))
@@ -129,7 +130,14 @@ def test_pretrain_then_learn(tmp_path, point_env, point_dataset, cls, options):
     model.learn(30)
     assert model.num_timesteps == 30 and model._n_updates == 10 + 20
     header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
-    for key in ("train/cql_loss", "train/q_data", "train/q_ood", "train/alpha_prime", "train/td_loss", "time/offline_gradient_steps"):
+    for key in (
+        "train/cql_loss",
+        "train/q_data",
+        "train/q_ood",
+        "train/alpha_prime",
+        "train/td_loss",
+        "time/offline_gradient_steps",
+    ):
         assert key in header
     if cls is CalQL:
         assert "train/calql_bound_rate" in header

@@ -55,7 +55,10 @@ def test_save_load_round_trip_with_lagrange(tmp_path, point_env, cls):
 
     loaded = cls.load(path, env=point_env)
     assert th.equal(loaded.log_alpha_prime, model.log_alpha_prime)
-    assert loaded.alpha_prime_optimizer.state_dict()["state"][0]["step"] == model.alpha_prime_optimizer.state_dict()["state"][0]["step"]
+    assert (
+        loaded.alpha_prime_optimizer.state_dict()["state"][0]["step"]
+        == model.alpha_prime_optimizer.state_dict()["state"][0]["step"]
+    )
     for (name, a), (_, b) in zip(model.policy.state_dict().items(), loaded.policy.state_dict().items()):
         assert th.equal(a, b), name
     obs = np.array([[0.3, 0.1]], dtype=np.float32)

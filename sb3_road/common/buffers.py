@@ -279,9 +279,7 @@ class MixedReplayBuffer(ReplayBuffer):
         rewards = rewards * self.reward_scale + self.reward_bias
         is_offline = th.zeros((batch_size, 1), dtype=th.bool, device=self.device)
         is_offline[:n_offline] = True
-        return MixedReplayBufferSamples(
-            observations, actions, next_observations, dones, rewards, None, mc_returns, is_offline
-        )
+        return MixedReplayBufferSamples(observations, actions, next_observations, dones, rewards, None, mc_returns, is_offline)
 
     def _offline_samples(self, n: int, env: VecNormalize | None) -> tuple[th.Tensor, ...]:
         inds = th.randint(0, self.offline_size, (n,), device=self.device)

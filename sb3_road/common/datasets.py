@@ -152,9 +152,7 @@ class OfflineDataset:
                 ref_min_score,
                 ref_max_score,
             )
-        return cls(
-            observations, actions, rewards, next_observations, terminals, timeouts, ref_min_score, ref_max_score
-        )
+        return cls(observations, actions, rewards, next_observations, terminals, timeouts, ref_min_score, ref_max_score)
 
     @classmethod
     def from_npz(cls, path: str | os.PathLike) -> "OfflineDataset":
@@ -217,9 +215,7 @@ class OfflineDataset:
         if isinstance(source, OfflineDataset):
             return source
         if not isinstance(source, (str, os.PathLike)):
-            raise ValueError(
-                f"'dataset' must be a Minari id, a path or an OfflineDataset, not {type(source).__name__}."
-            )
+            raise ValueError(f"'dataset' must be a Minari id, a path or an OfflineDataset, not {type(source).__name__}.")
         text = os.fspath(source)
         if text.endswith(".npz"):
             return cls.from_npz(text)

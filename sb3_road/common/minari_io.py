@@ -98,7 +98,9 @@ def load_minari_dataset(cls: "type[OfflineDataset]", dataset_id_or_path: str | o
             columns["term"].append(terminations)
             columns["trunc"].append(truncations)
     except Exception as error:
-        raise ValueError(f"The Minari dataset '{source}' is corrupt or unreadable ({type(error).__name__}: {error}).") from error
+        raise ValueError(
+            f"The Minari dataset '{source}' is corrupt or unreadable ({type(error).__name__}: {error})."
+        ) from error
     if not columns["obs"]:
         raise ValueError(f"The Minari dataset '{source}' is empty (0 episodes).")
     metadata = dataset.storage.metadata
