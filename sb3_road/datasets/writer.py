@@ -146,7 +146,11 @@ def write_minari_dataset(
     ]
     with warnings.catch_warnings():
         # minari nags about code_permalink / author_email, which a locally made dataset does not have
-        warnings.filterwarnings("ignore", message=".*(code_permalink|author_email|env_spec is None).*", category=UserWarning)
+        warnings.filterwarnings(
+            "ignore",
+            message=".*(code_permalink|author_email|algorithm_name|eval_env|env_spec is None).*",
+            category=UserWarning,
+        )
         dataset = minari.create_dataset_from_buffers(
             dataset_id=dataset_id,
             buffer=buffers,
