@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch as th
 import yaml
-from conftest import PointEnv, make_point_dataset
+from tests.conftest import PointEnv, make_point_dataset
 
 from sb3_road import CalQL
 from sb3_road.cli import main
@@ -123,6 +123,7 @@ def test_resume_continues_the_run(tmp_path, npz_dataset, capsys):
 
 
 def test_plot_command(tmp_path, npz_dataset):
+    pytest.importorskip("matplotlib")
     for seed in ("1", "2"):
         assert main(train_args(npz_dataset, tmp_path / "runs" / f"s{seed}", "--seed", seed)) == 0
     figure = tmp_path / "curves.png"

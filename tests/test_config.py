@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch as th
 import yaml
-from conftest import PointEnv, make_point_dataset
+from tests.conftest import PointEnv, make_point_dataset
 from sb3_contrib import TQC
 from stable_baselines3 import SAC, TD3
 

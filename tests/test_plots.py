@@ -7,6 +7,8 @@ import yaml
 
 from sb3_road import plots
 
+pytest.importorskip("matplotlib")  # the `plots` extra
+
 
 def write_run(root, name, env="Task-v0", algo="calql", mixing="road", seed=0, evals=(), history=()):
     """A fake run folder in the layout of `sb3-road train`."""
@@ -85,6 +87,7 @@ def test_sensitivity(tmp_path):
 
 
 def test_aggregate(tmp_path):
+    pytest.importorskip("rliable")
     rng = np.random.default_rng(0)
     finals = {}
     for task in ("A-v0", "B-v0"):

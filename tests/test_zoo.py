@@ -5,7 +5,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from conftest import PointEnv, make_point_dataset
+from tests.conftest import PointEnv, make_point_dataset
 
 from sb3_road import CQL, CalQL, MixedReplayBuffer
 from sb3_road.mixing import UCB
