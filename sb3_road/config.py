@@ -49,6 +49,7 @@ RUN_DEFAULTS: dict[str, Any] = {
     "checkpoint_every": 0,  # environment steps between two checkpoints in checkpoints/ (0: none)
     "env_kwargs": {},
     "policy": "MlpPolicy",
+    "label": None,  # the method's name in plots (default: the mixing spec)
 }
 
 #: Keys of rl-zoo3's format that are translated into run keys (rl-zoo3 name -> ours).
@@ -231,7 +232,12 @@ def load_config_file(path: str | os.PathLike, env_id: str | None = None) -> dict
 
 def _is_zoo_layout(content: dict[str, Any]) -> bool:
     """rl-zoo3's layout: every value is a mapping and no key is a known run key."""
-    return bool(content) and all(isinstance(v, dict) for v in content.values()) and not (set(content) & set(RUN_DEFAULTS))
+    dict_keys = {"policy_kwargs", "replay_buffer_kwargs", "env_kwargs", "mixing_kwargs"}
+    return (
+        bool(content)
+        and all(isinstance(v, dict) for v in content.values())
+        and not (set(content) & (set(RUN_DEFAULTS) | dict_keys))
+    )
 
 
 def normalize_config(config: dict[str, Any]) -> dict[str, Any]:

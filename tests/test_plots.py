@@ -10,12 +10,12 @@ from sb3_road import plots
 pytest.importorskip("matplotlib")  # the `plots` extra
 
 
-def write_run(root, name, env="Task-v0", algo="calql", mixing="road", seed=0, evals=(), history=()):
+def write_run(root, name, env="Task-v0", algo="calql", mixing="road", seed=0, evals=(), history=(), label=None):
     """A fake run folder in the layout of `sb3-road train`."""
     path = os.path.join(root, name)
     os.makedirs(path)
     with open(os.path.join(path, "config.yml"), "w") as file:
-        yaml.safe_dump(dict(env=env, algo=algo, mixing=mixing, seed=seed), file)
+        yaml.safe_dump(dict(env=env, algo=algo, mixing=mixing, seed=seed, label=label), file)
     with open(os.path.join(path, "progress.csv"), "w", newline="") as file:
         writer = csv.writer(file)
         writer.writerow(["time/total_timesteps", "eval/normalized_score", "train/critic_loss"])
@@ -40,6 +40,7 @@ def test_curves(tmp_path):
     write_run(tmp_path, "a1", seed=1, evals=[(0, 0.2), (100, 0.6), (200, 1.0)])
     write_run(tmp_path, "b0", mixing="fixed:0.5", evals=[(0, 0.1), (200, 0.3)])
     write_run(tmp_path, "c0", env="Other-v0", evals=[(0, 0.5), (50, 0.7)])
+    write_run(tmp_path, "d0", env="Other-v0", label="ROAD every 5 episodes", evals=[(0, 0.1), (50, 0.2)])
     out = str(tmp_path / "fig" / "curves.png")
     csv_path = plots.plot([str(tmp_path / "*")], out, kind="curves")
     assert os.path.getsize(out) > 1000 and csv_path == str(tmp_path / "fig" / "curves.csv")
@@ -52,6 +53,7 @@ def test_curves(tmp_path):
     fixed = [r for r in rows if r["method"] == "fixed:0.5"]
     assert [float(r["mean"]) for r in fixed] == pytest.approx([0.1, 0.3])
     assert {r["task"] for r in rows} == {"Task-v0", "Other-v0"}
+    assert {r["method"] for r in rows if r["task"] == "Other-v0"} == {"road", "ROAD every 5 episodes"}
 
 
 def test_curves_interpolate_on_common_steps(tmp_path):
