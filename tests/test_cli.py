@@ -129,6 +129,12 @@ def test_resume_continues_the_run(tmp_path, npz_dataset, capsys):
     model = CalQL.load(out / "model.zip", env=PointEnv())
     assert model.num_timesteps == 150 and model._n_offline_updates == 20  # no second pre-training
     assert "4 evaluations" in capsys.readouterr().out
+    # a resumed run keeps its configuration, and needs more steps to go on
+    assert main(["train", "--resume", str(out), "--mixing", "fixed:0.3", "--online-steps", "200"]) == 2
+    assert "cannot change mixing" in capsys.readouterr().err
+    assert main(["train", "--resume", str(out), "--no-progress"]) == 2
+    assert "give a larger --online-steps" in capsys.readouterr().err
+    assert [step for step, _ in evaluations(read_progress(out))] == [0, 50, 100, 150]  # untouched
 
 
 def test_plot_command(tmp_path, npz_dataset):
