@@ -192,7 +192,7 @@ def test_kitchen_mujoco_guard():
 
     check_mujoco_for_kitchen("3.11.0")
     check_mujoco_for_kitchen("2.3.7")
-    with pytest.raises(ValueError, match="mujoco<3.12"):
+    with pytest.raises(ValueError, match=r"mujoco<3\.12"):
         check_mujoco_for_kitchen("3.12.0")
     with pytest.raises(ValueError, match="get_joint_qpos"):
         check_mujoco_for_kitchen("4.0.1")
