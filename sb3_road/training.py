@@ -453,8 +453,9 @@ def format_summary(result: RunResult) -> str:
     ]
     if result.evaluations:
         first = result.evaluations[0][1]
+        start = "after offline" if config["offline_steps"] > 0 else "at start"
         lines.append(
-            f"normalized     after offline {first:.3f} -> final {result.final_score:.3f} (best {result.best_score:.3f}, "
+            f"normalized     {start} {first:.3f} -> final {result.final_score:.3f} (best {result.best_score:.3f}, "
             f"{len(result.evaluations)} evaluations of {config['eval_episodes']} episodes)"
         )
     if result.mixing_history:
