@@ -3,7 +3,9 @@
 import os
 
 from sb3_road.calql import CalQL
+from sb3_road import mixing
 from sb3_road.common.buffers import MixedReplayBuffer, MixedReplayBufferSamples
+from sb3_road.common.callbacks import MixingCallback, ROADCallback
 from sb3_road.common.datasets import OfflineDataset
 from sb3_road.cql import CQL
 
@@ -15,6 +17,9 @@ __all__ = [
     "CalQL",
     "MixedReplayBuffer",
     "MixedReplayBufferSamples",
+    "MixingCallback",
     "OfflineDataset",
+    "ROADCallback",
     "__version__",
+    "mixing",
 ]
