@@ -184,15 +184,7 @@ def test_pickled_buffer_carries_a_reference_not_the_arrays(tmp_path):
 
     dataset = make_point_dataset()
     path = tmp_path / "data.npz"
-    np.savez(
-        path,
-        observations=dataset.observations,
-        actions=dataset.actions,
-        rewards=dataset.rewards,
-        terminals=dataset.terminals,
-        timeouts=dataset.timeouts,
-        next_observations=dataset.next_observations,
-    )
+    dataset.to_npz(path)
     buffer = _buffer(OfflineDataset.from_npz(path))
     _fill(buffer, 5)
     blob = pickle.dumps(buffer)

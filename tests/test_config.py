@@ -1,7 +1,6 @@
 import os
 
 import gymnasium as gym
-import numpy as np
 import pytest
 import torch as th
 import yaml
@@ -27,17 +26,7 @@ if ENV_ID not in gym.registry:
 def npz_dataset(tmp_path):
     dataset = make_point_dataset(n_episodes=10)
     path = str(tmp_path / "point.npz")
-    np.savez(
-        path,
-        observations=dataset.observations,
-        actions=dataset.actions,
-        rewards=dataset.rewards,
-        terminals=dataset.terminals,
-        timeouts=dataset.timeouts,
-        next_observations=dataset.next_observations,
-        ref_min_score=0.0,
-        ref_max_score=1.0,
-    )
+    dataset.to_npz(path)
     return path
 
 

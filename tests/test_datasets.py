@@ -182,3 +182,13 @@ def test_from_minari_reads_a_dataset_folder(tmp_path):
     assert len(dataset) == 15
     with pytest.raises(ValueError, match="not a Minari dataset"):
         OfflineDataset.from_minari(str(tmp_path))
+
+
+def test_to_npz_round_trip(tmp_path):
+    data = _arrays()
+    data["terminals"][2] = True
+    dataset = OfflineDataset.from_arrays(**data, next_observations=data["observations"] + 1, ref_min_score=0.0, ref_max_score=4.0)
+    loaded = OfflineDataset.from_npz(dataset.to_npz(tmp_path / "d.npz"))
+    for field in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts", "episode_ends"):
+        np.testing.assert_array_equal(getattr(loaded, field), getattr(dataset, field))
+    assert (loaded.ref_min_score, loaded.ref_max_score) == (0.0, 4.0)

@@ -25,8 +25,7 @@ if ENV_ID not in gym.registry:
 def zoo_config(tmp_path):
     dataset = make_point_dataset(n_episodes=10)
     path = str(tmp_path / "point.npz")
-    arrays = {name: getattr(dataset, name) for name in ("observations", "actions", "rewards", "terminals", "timeouts")}
-    np.savez(path, next_observations=dataset.next_observations, ref_min_score=0.0, ref_max_score=1.0, **arrays)
+    dataset.to_npz(path)
     config = tmp_path / "calql.yml"
     config.write_text(f"""
 {ENV_ID}:

@@ -187,6 +187,27 @@ class OfflineDataset:
         dataset.source = path
         return dataset
 
+    def to_npz(self, path: str | os.PathLike) -> str:
+        """
+        Write the dataset as D4RL-style arrays that :meth:`from_npz` reads back.
+
+        :param path: the file to write (``.npz``)
+        :return: the path written
+        """
+        path = os.fspath(path)
+        refs = {key: value for key, value in (("ref_min_score", self.ref_min_score), ("ref_max_score", self.ref_max_score))}
+        np.savez(
+            path,
+            observations=self.observations,
+            actions=self.actions,
+            rewards=self.rewards,
+            terminals=self.terminals,
+            timeouts=self.timeouts,
+            next_observations=self.next_observations,
+            **{key: value for key, value in refs.items() if value is not None},
+        )
+        return path
+
     @classmethod
     def from_minari(cls, dataset_id_or_path: str | os.PathLike) -> "OfflineDataset":
         """
