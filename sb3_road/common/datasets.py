@@ -195,7 +195,7 @@ class OfflineDataset:
         :return: the path written
         """
         path = os.fspath(path)
-        refs = {key: value for key, value in (("ref_min_score", self.ref_min_score), ("ref_max_score", self.ref_max_score))}
+        scores = (("ref_min_score", self.ref_min_score), ("ref_max_score", self.ref_max_score))
         np.savez(
             path,
             observations=self.observations,
@@ -204,7 +204,7 @@ class OfflineDataset:
             terminals=self.terminals,
             timeouts=self.timeouts,
             next_observations=self.next_observations,
-            **{key: value for key, value in refs.items() if value is not None},
+            **{key: value for key, value in scores if value is not None},
         )
         return path
 
