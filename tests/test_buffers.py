@@ -191,3 +191,23 @@ def test_pickled_buffer_carries_a_reference_not_the_arrays(tmp_path):
     restored = pickle.loads(blob)
     assert restored.offline_size == len(dataset) and restored.pos == 5
     assert len(pickle.dumps(OfflineDataset.from_npz(path))) < 500
+
+
+def test_buffer_mode_is_uniform_over_transitions_with_several_envs(point_dataset):
+    # 4 envs: every online row holds 4 transitions
+    buffer = MixedReplayBuffer(1000, OBS, ACT, device="cpu", n_envs=4, dataset=point_dataset, mode="buffer")
+    _fill(buffer, len(point_dataset) // 4, n_envs=4)
+    np.random.seed(1)
+    th.manual_seed(1)
+    share = np.mean([buffer.sample(256).is_offline.float().mean().item() for _ in range(40)])
+    expected = len(point_dataset) / (len(point_dataset) + 4 * (len(point_dataset) // 4))
+    assert abs(share - expected) < 0.05
+
+
+def test_abandoned_episodes_keep_unbounded_returns(point_dataset):
+    buffer = _buffer(point_dataset, gamma=0.5, offline_fraction=0.0)
+    _fill(buffer, 3, reward=1.0)  # an episode cut short by an env reset without a done
+    buffer.abandon_episodes()
+    _fill(buffer, 2, reward=2.0, done_every=2)
+    assert np.isneginf(buffer.mc_returns[:3, 0]).all()
+    np.testing.assert_allclose(buffer.mc_returns[3:5, 0], [3.0, 2.0])

@@ -116,8 +116,9 @@ def test_calql_bound_touches_only_the_policy_action_terms(point_env, point_datas
 @pytest.mark.parametrize("gap,direction", [(-100.0, 1), (1e6, -1)])
 def test_lagrange_multiplier_moves_with_the_gap(point_env, point_dataset, gap, direction):
     model = _model(CQL, point_env, point_dataset, cql_lagrange=True, cql_target_action_gap=gap, batch_size=32)
+    assert model.log_alpha_prime.item() == 1.0  # JaxCQL's initial value
     model.pretrain(5)
-    assert direction * model.log_alpha_prime.item() > 0
+    assert direction * (model.log_alpha_prime.item() - 1.0) > 0
 
 
 @pytest.mark.parametrize("cls", [CQL, CalQL])
@@ -215,3 +216,31 @@ def test_calql_learns_the_point_task_offline(point_dataset):
     success, _ = evaluate_policy(model, env, n_eval_episodes=10, deterministic=True)
     assert success >= 0.9
     assert isinstance(model.replay_buffer, MixedReplayBuffer)
+
+
+def test_pretrain_fits_unfitted_vec_normalize_statistics(point_dataset):
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    venv = VecNormalize(DummyVecEnv([PointEnv]), norm_reward=False)
+    model = CQL(
+        "MlpPolicy", venv, replay_buffer_kwargs=dict(dataset=point_dataset), policy_kwargs=TINY, batch_size=16, cql_n_actions=2
+    )
+    model.pretrain(2)
+    np.testing.assert_allclose(venv.obs_rms.mean, point_dataset.observations.mean(axis=0), rtol=1e-3, atol=1e-4)
+    batch = model.replay_buffer.sample(64, env=venv)
+    assert batch.observations.abs().max() < 10.0  # not clipped
+
+
+def test_calql_refuses_normalized_rewards(point_dataset):
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    with pytest.raises(ValueError, match="norm_reward"):
+        CalQL("MlpPolicy", VecNormalize(DummyVecEnv([PointEnv])), replay_buffer_kwargs=dict(dataset=point_dataset))
+
+
+def test_a_new_learn_abandons_the_episode_in_progress(point_dataset):
+    model = _model(CalQL, PointEnv(max_steps=50), point_dataset, batch_size=8, cql_n_actions=2)
+    model.learn(10)
+    assert model.replay_buffer._episode_lengths[0] == 10
+    model.learn(5)  # reset_num_timesteps=True resets the env: the 10 steps never get returns
+    assert np.isneginf(model.replay_buffer.mc_returns[:15, 0]).all()

@@ -187,8 +187,40 @@ def test_from_minari_reads_a_dataset_folder(tmp_path):
 def test_to_npz_round_trip(tmp_path):
     data = _arrays()
     data["terminals"][2] = True
-    dataset = OfflineDataset.from_arrays(**data, next_observations=data["observations"] + 1, ref_min_score=0.0, ref_max_score=4.0)
+    dataset = OfflineDataset.from_arrays(
+        **data, next_observations=data["observations"] + 1, ref_min_score=0.0, ref_max_score=4.0
+    )
     loaded = OfflineDataset.from_npz(dataset.to_npz(tmp_path / "d.npz"))
     for field in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts", "episode_ends"):
         np.testing.assert_array_equal(getattr(loaded, field), getattr(dataset, field))
     assert (loaded.ref_min_score, loaded.ref_max_score) == (0.0, 4.0)
+
+
+def test_from_arrays_length_mismatch_names_the_field():
+    data = _arrays()
+    data["rewards"] = data["rewards"][:-1]
+    with pytest.raises(ValueError, match="'rewards' has 9"):
+        OfflineDataset.from_arrays(**data)
+
+
+def test_sources_are_absolute_and_clipping_survives_a_reload(tmp_path, monkeypatch):
+    import pickle
+
+    data = _arrays()
+    data["actions"][0, 0] = 3.0
+    monkeypatch.chdir(tmp_path)
+    np.savez("d.npz", **data)
+    dataset = OfflineDataset.from_npz("d.npz")
+    assert dataset.source == str(tmp_path / "d.npz")
+    dataset.clip_actions(spaces.Box(-1, 1, (2,)))
+    monkeypatch.chdir("/")
+    reloaded = pickle.loads(pickle.dumps(dataset))
+    assert reloaded is not dataset and reloaded.actions.max() == 1.0
+
+
+def test_deepcopy_shares_the_dataset():
+    import copy
+
+    dataset = OfflineDataset.from_arrays(**_arrays())
+    config = copy.deepcopy({"dataset": dataset})
+    assert config["dataset"] is dataset

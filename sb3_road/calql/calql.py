@@ -33,6 +33,12 @@ class CalQL(CQL):
                 "CalQL needs Monte-Carlo returns from replay_buffer_class=MixedReplayBuffer, got "
                 f"{getattr(self.replay_buffer_class, '__name__', self.replay_buffer_class)}."
             )
+        venv = self._vec_normalize_env
+        if venv is not None and venv.norm_reward:
+            raise ValueError(
+                "CalQL with VecNormalize(norm_reward=True) would bound normalised Q-values by unnormalised Monte-Carlo "
+                "returns; use norm_reward=False (reward_scale / reward_bias rescale rewards consistently)."
+            )
         super()._setup_model()
 
     def _bound_policy_q_values(self, q_policy: th.Tensor, mc_returns: th.Tensor | None) -> tuple[th.Tensor, th.Tensor | None]:

@@ -233,6 +233,13 @@ class MixedReplayBuffer(ReplayBuffer):
         )
         self._episode_lengths[env_idx] = 0
 
+    def abandon_episodes(self) -> None:
+        """
+        Forget the episodes in progress, when the environments are reset without a done (a new ``learn()``):
+        their transitions keep ``mc_returns = -inf`` instead of taking the next episode's returns.
+        """
+        self._episode_lengths.fill(0)
+
     def reset(self) -> None:
         super().reset()
         if hasattr(self, "mc_returns"):
@@ -240,17 +247,19 @@ class MixedReplayBuffer(ReplayBuffer):
             self._episode_lengths.fill(0)
 
     # ------------------------------------------------------------------ sampling
-    def _batch_split(self, batch_size: int) -> tuple[int, np.ndarray | None]:
-        """How many offline rows, and the online indices, of the next batch."""
+    def _batch_split(self, batch_size: int) -> tuple[int, np.ndarray | None, np.ndarray | None]:
+        """How many offline rows, and the online (row, env) indices, of the next batch."""
         online_size = self.buffer_size if self.full else self.pos
         if self._offline_only or online_size == 0:
-            return batch_size, None
+            return batch_size, None, None
         if self.mode == "buffer":
-            draws = np.random.randint(0, self.offline_size + online_size, size=batch_size)
+            # uniform over every stored transition: each online row holds n_envs of them
+            draws = np.random.randint(0, self.offline_size + online_size * self.n_envs, size=batch_size)
             online = draws[draws >= self.offline_size] - self.offline_size
-            return batch_size - len(online), online
+            return batch_size - len(online), online // self.n_envs, online % self.n_envs
         n_offline = round(self._offline_fraction * batch_size)
-        return n_offline, np.random.randint(0, online_size, size=batch_size - n_offline)
+        n_online = batch_size - n_offline
+        return n_offline, np.random.randint(0, online_size, size=n_online), np.random.randint(0, self.n_envs, size=n_online)
 
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> MixedReplayBufferSamples:  # type: ignore[override]
         """
@@ -260,7 +269,7 @@ class MixedReplayBuffer(ReplayBuffer):
         :param env: a ``VecNormalize`` to normalise observations and rewards with, or None
         :return: the batch, offline rows first
         """
-        n_offline, online_inds = self._batch_split(batch_size)
+        n_offline, online_inds, env_indices = self._batch_split(batch_size)
         parts = []
         if n_offline > 0:
             if not self._offline:
@@ -270,7 +279,7 @@ class MixedReplayBuffer(ReplayBuffer):
                 )
             parts.append(self._offline_samples(n_offline, env))
         if online_inds is not None and len(online_inds) > 0:
-            parts.append(self._online_samples(online_inds, env))
+            parts.append(self._online_samples(online_inds, env_indices, env))
         if len(parts) == 1:
             fields = list(parts[0])
         else:
@@ -293,8 +302,9 @@ class MixedReplayBuffer(ReplayBuffer):
             rewards = self.to_torch(self._normalize_reward(rewards.cpu().numpy(), env))
         return observations, data["actions"][inds], next_observations, data["dones"][inds], rewards, data["mc_returns"][inds]
 
-    def _online_samples(self, batch_inds: np.ndarray, env: VecNormalize | None) -> tuple[th.Tensor, ...]:
-        env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+    def _online_samples(
+        self, batch_inds: np.ndarray, env_indices: np.ndarray, env: VecNormalize | None
+    ) -> tuple[th.Tensor, ...]:
         data = (
             self._normalize_obs(self.observations[batch_inds, env_indices, :], env),
             self.actions[batch_inds, env_indices, :],

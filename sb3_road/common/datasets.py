@@ -125,11 +125,14 @@ class OfflineDataset:
         terminals = np.asarray(terminals).reshape(-1).astype(bool)
         timeouts = np.zeros_like(terminals) if timeouts is None else np.asarray(timeouts).reshape(-1).astype(bool)
         if next_observations is None:
-            if len(terminals) != len(observations) or len(timeouts) != len(observations):
-                raise ValueError(
-                    f"'terminals' ({len(terminals)}) and 'timeouts' ({len(timeouts)}) must have one entry per "
-                    f"observation ({len(observations)})."
-                )
+            lengths = {"actions": len(actions), "rewards": len(np.asarray(rewards).reshape(-1))}
+            lengths.update(terminals=len(terminals), timeouts=len(timeouts))
+            for name, length in lengths.items():
+                if length != len(observations):
+                    raise ValueError(
+                        f"The offline dataset's fields differ in length: 'observations' has {len(observations)} rows, "
+                        f"'{name}' has {length}."
+                    )
             # a row's successor is the next row; the last row of a time-limited episode has none, so it
             # is dropped (as D4RL's qlearning_dataset does) and the row before it closes the episode
             ends_here = terminals | timeouts
@@ -184,7 +187,7 @@ class OfflineDataset:
             next_observations=arrays.get("next_observations"),
             **refs,
         )
-        dataset.source = path
+        dataset.source = os.path.abspath(path)
         return dataset
 
     def to_npz(self, path: str | os.PathLike) -> str:
@@ -324,9 +327,15 @@ class OfflineDataset:
         :return: this dataset
         """
         np.clip(self.actions, action_space.low, action_space.high, out=self.actions)
+        # a saved model reads the source again: it must clip again
+        self.source_kwargs["clipped_to"] = (action_space.low.tolist(), action_space.high.tolist())
         return self
 
     # ------------------------------------------------------------------ pickling: a reference, not the arrays
+    def __deepcopy__(self, memo: dict[int, Any]) -> "OfflineDataset":
+        # the arrays are never modified after construction (except by clip_actions): copies share them
+        return self
+
     def __reduce__(self):
         if self.source is not None:
             return (_reload_dataset, (self.source, self.source_kwargs))

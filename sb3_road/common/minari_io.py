@@ -74,6 +74,9 @@ def load_minari_dataset(cls: "type[OfflineDataset]", dataset_id_or_path: str | o
     :return: the dataset
     """
     source = os.fspath(dataset_id_or_path)
+    if os.path.isdir(source):
+        # a folder is stored absolute, so that a saved model loads from any working directory
+        source = os.path.abspath(source)
     try:
         dataset = _open(source)
     except ValueError:

@@ -33,8 +33,9 @@ class CQL(SAC):
 
     :param policy: the policy model (``"MlpPolicy"`` or a :class:`CQLPolicy` subclass)
     :param env: the environment
-    :param learning_rate: learning rate of the entropy coefficient (and the default of the two below)
-    :param actor_learning_rate: learning rate of the actor (paper: 1e-4); None uses ``learning_rate``
+    :param learning_rate: SB3's base learning rate, used where one of the two below is None
+    :param actor_learning_rate: learning rate of the actor and of the entropy coefficient (paper: 1e-4, as JaxCQL's
+        alpha); None uses ``learning_rate``
     :param critic_learning_rate: learning rate of the critics and of the Lagrange multiplier (paper: 3e-4);
         None uses ``learning_rate``
     :param buffer_size: size of the online replay buffer
@@ -198,7 +199,8 @@ class CQL(SAC):
             self.learning_rate if self.critic_learning_rate is None else self.critic_learning_rate
         )
         if self.cql_lagrange:
-            self.log_alpha_prime = th.zeros(1, device=self.device, requires_grad=True)
+            # log(alpha') starts at 1.0, as JaxCQL's and Cal-QL's Scalar(1.0)
+            self.log_alpha_prime = th.ones(1, device=self.device, requires_grad=True)
             self.alpha_prime_optimizer = th.optim.Adam([self.log_alpha_prime], lr=self.critic_lr_schedule(1))
         use_bf16 = resolve_precision(self.precision, self.device)
         self.critic.use_bf16 = use_bf16
@@ -392,6 +394,10 @@ class CQL(SAC):
             )
         if buffer.offline_size == 0:
             raise ValueError("pretrain() needs offline data, but the buffer's dataset is missing: call set_dataset().")
+        venv = self._vec_normalize_env
+        if venv is not None and venv.norm_obs and self.num_timesteps == 0 and venv.obs_rms.count < 1:
+            # the statistics would be unfitted (mean 0, var 1, then clipping): fit them to the offline data
+            venv.obs_rms.update(buffer.dataset.observations)  # type: ignore[union-attr]
         if not self._custom_logger:
             # one logger for both phases, so that pre-training and fine-tuning share a log folder
             self.set_logger(configure_logger(self.verbose, self.tensorboard_log, self.__class__.__name__, True))
@@ -417,6 +423,20 @@ class CQL(SAC):
         if bar is not None:
             bar.close()
         return self
+
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ):
+        resets_env = reset_num_timesteps or self._last_obs is None
+        result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        if resets_env and isinstance(self.replay_buffer, MixedReplayBuffer):
+            self.replay_buffer.abandon_episodes()
+        return result
 
     def learn(
         self: SelfCQL,
