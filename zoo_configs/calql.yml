@@ -7,7 +7,9 @@
 # Shared values: the ROAD paper's Table 1 (batch 256, buffer 1e6, discount 0.99, policy lr 1e-4, Q lr 3e-4,
 # orthogonal init, policy 256-256, Q 256-256-256-256, CQL min-Q weight 5.0, target action gap 0.8).
 # Per domain: the Cal-QL authors' scripts (antmaze: min-Q weight 5 with the Lagrange gap 0.8, reward scale 10 and
-# bias -5; adroit-binary: min-Q weight 1, 512-wide networks, 20k offline steps; kitchen: min-Q weight 5, mixing 0.25).
+# bias -5; adroit-binary: min-Q weight 1, 512-wide networks, 20k offline steps, reward scale 10 and bias -5; kitchen:
+# min-Q weight 5, mixing 0.25, no importance sampling, 512-512-512 networks, infinite-horizon returns; max-target
+# backup everywhere, the default of the authors' conservative_sac.py).
 # Step counts: the paper's Appendix A (antmaze 1M offline + 1M online, adroit 20k + 1M, kitchen 500k + 1.25M).
 # `n_timesteps` counts the online environment steps; `offline_steps` the offline gradient steps that
 # `learn()` runs first. The mixing strategy is a callback: `spec` takes any mixing spec (road, road:c=0.5,
@@ -34,6 +36,8 @@ shared: &shared
   cql_min_q_weight: 5.0
   cql_target_action_gap: 0.8
   backup_entropy: false
+  # the default of the Cal-QL authors' conservative_sac.py, for every domain
+  cql_max_target_backup: true
   replay_buffer_class: MixedReplayBuffer
   callback:
     - sb3_road.zoo.MixingSpecCallback:
@@ -44,7 +48,6 @@ antmaze: &antmaze
   n_timesteps: !!float 1e6
   offline_steps: 1000000
   cql_lagrange: true
-  cql_max_target_backup: true
   reward_scale: 10.0
   reward_bias: -5.0
   policy_kwargs: "dict(net_arch=dict(pi=[256, 256], qf=[256, 256, 256, 256]), orthogonal_init=True)"
@@ -55,6 +58,9 @@ adroit_binary: &adroit_binary
   offline_steps: 20000
   cql_min_q_weight: 1.0
   cql_lagrange: false
+  # the authors' run_adroit.sh: scale 10 and bias 5 on rewards in {-1, 0}, i.e. scale 10 and bias -5 on {0, 1}
+  reward_scale: 10.0
+  reward_bias: -5.0
   policy_kwargs: "dict(net_arch=dict(pi=[512, 512], qf=[512, 512, 512]), orthogonal_init=True)"
 
 kitchen: &kitchen
@@ -63,7 +69,9 @@ kitchen: &kitchen
   offline_steps: 500000
   cql_min_q_weight: 5.0
   cql_lagrange: false
-  policy_kwargs: "dict(net_arch=dict(pi=[256, 256], qf=[256, 256, 256, 256]), orthogonal_init=True)"
+  # the authors' run_kitchen.sh: no importance sampling, 512-512-512 networks
+  cql_importance_sample: false
+  policy_kwargs: "dict(net_arch=dict(pi=[512, 512, 512], qf=[512, 512, 512]), orthogonal_init=True)"
 
 locomotion: &locomotion
   <<: *shared
@@ -102,10 +110,10 @@ sb3_road/relocate-binary-v0:
 # Cal-QL's kitchen baseline mixes a fixed 0.25: use spec fixed:0.25 for it; ROAD starts from 0.25.
 sb3_road/kitchen-mixed-v0:
   <<: *kitchen
-  replay_buffer_kwargs: "dict(dataset='D4RL/kitchen/mixed-v2', offline_fraction=0.25)"
+  replay_buffer_kwargs: "dict(dataset='D4RL/kitchen/mixed-v2', offline_fraction=0.25, timeout_bootstrap=True)"
 sb3_road/kitchen-v0:
   <<: *kitchen
-  replay_buffer_kwargs: "dict(dataset='D4RL/kitchen/complete-v2', offline_fraction=0.25)"
+  replay_buffer_kwargs: "dict(dataset='D4RL/kitchen/complete-v2', offline_fraction=0.25, timeout_bootstrap=True)"
 HalfCheetah-v5:
   <<: *locomotion
   replay_buffer_kwargs: "dict(dataset='sb3_road/halfcheetah-medium-replay-v0', offline_fraction=0.5)"
