@@ -103,18 +103,21 @@ def algorithm_class(name: str) -> type:
 def algorithm_arguments(cls: type) -> set[str]:
     """
     :param cls: an SB3 algorithm class
-    :return: the names of its constructor arguments (over the class hierarchy)
+    :return: the names of its constructor arguments (up the class hierarchy only through ``**kwargs``)
     """
     names: set[str] = set()
     for klass in cls.__mro__:
         init = klass.__dict__.get("__init__")
         if init is None:
             continue
+        forwards_kwargs = False
         for parameter in inspect.signature(init).parameters.values():
-            if parameter.kind in (parameter.VAR_POSITIONAL, parameter.VAR_KEYWORD) or parameter.name == "self":
-                continue
-            names.add(parameter.name)
-        if klass.__name__ == "BaseAlgorithm":
+            if parameter.kind == parameter.VAR_KEYWORD:
+                forwards_kwargs = True
+            elif parameter.kind != parameter.VAR_POSITIONAL and parameter.name != "self":
+                names.add(parameter.name)
+        # a constructor without **kwargs decides alone what its subclass accepts (CQL hides SAC's n_steps)
+        if not forwards_kwargs or klass.__name__ == "BaseAlgorithm":
             break
     return names - set(RESERVED)
 

@@ -228,3 +228,13 @@ def test_zoo_config_files_resolve(algo):
     kitchen = resolve_config(full, {"algo": algo}, "sb3_road/kitchen-mixed-v0")
     assert kitchen["cql_min_q_weight"] == 5.0 and kitchen["offline_fraction"] == 0.25
     assert (kitchen["offline_steps"], kitchen["online_steps"]) == (500_000, 1_250_000)
+
+
+def test_keys_the_algorithm_does_not_take_are_unknown():
+    from sb3_road import CalQL
+    from sb3_road.config import algorithm_arguments
+
+    accepted = algorithm_arguments(CalQL)
+    assert "cql_lagrange" in accepted and "policy_kwargs" in accepted
+    # SAC's arguments that CQL's constructor does not forward
+    assert not {"n_steps", "use_sde", "sde_sample_freq", "optimize_memory_usage"} & accepted
