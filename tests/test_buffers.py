@@ -71,7 +71,6 @@ def test_offline_only_context(point_dataset):
 
 
 def test_buffer_mode_samples_uniformly_over_the_union(point_dataset):
-    buffer = _buffer(point_dataset, mode="buffer", offline_fraction=0.0)
     n_online = len(point_dataset)  # as many online as offline rows: about half of each batch
     buffer = MixedReplayBuffer(n_online, OBS, ACT, device="cpu", dataset=point_dataset, mode="buffer")
     _fill(buffer, n_online)
