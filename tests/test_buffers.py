@@ -71,7 +71,6 @@ def test_offline_only_context(point_dataset):
 
 
 def test_buffer_mode_samples_uniformly_over_the_union(point_dataset):
-    buffer = _buffer(point_dataset, mode="buffer", offline_fraction=0.0)
     n_online = len(point_dataset)  # as many online as offline rows: about half of each batch
     buffer = MixedReplayBuffer(n_online, OBS, ACT, device="cpu", dataset=point_dataset, mode="buffer")
     _fill(buffer, n_online)
@@ -102,7 +101,14 @@ def test_online_mc_returns_are_filled_when_the_episode_ends(point_dataset):
     _fill(buffer, 2, reward=2.0)
     assert np.isneginf(buffer.mc_returns[3:5, 0]).all()
     # a time-limited end is cut too
-    buffer.add(np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 2)), np.array([2.0]), np.array([True]), [{"TimeLimit.truncated": True}])
+    buffer.add(
+        np.zeros((1, 2)),
+        np.zeros((1, 2)),
+        np.zeros((1, 2)),
+        np.array([2.0]),
+        np.array([True]),
+        [{"TimeLimit.truncated": True}],
+    )
     np.testing.assert_allclose(buffer.mc_returns[3:6, 0], [3.5, 3.0, 2.0])
     assert buffer.dones[5, 0] == 1 and buffer.timeouts[5, 0] == 1
 
@@ -177,18 +183,30 @@ def test_pickled_buffer_carries_a_reference_not_the_arrays(tmp_path):
 
     dataset = make_point_dataset()
     path = tmp_path / "data.npz"
-    np.savez(
-        path,
-        observations=dataset.observations,
-        actions=dataset.actions,
-        rewards=dataset.rewards,
-        terminals=dataset.terminals,
-        timeouts=dataset.timeouts,
-        next_observations=dataset.next_observations,
-    )
+    dataset.to_npz(path)
     buffer = _buffer(OfflineDataset.from_npz(path))
     _fill(buffer, 5)
     blob = pickle.dumps(buffer)
     restored = pickle.loads(blob)
     assert restored.offline_size == len(dataset) and restored.pos == 5
     assert len(pickle.dumps(OfflineDataset.from_npz(path))) < 500
+
+
+def test_buffer_mode_is_uniform_over_transitions_with_several_envs(point_dataset):
+    # 4 envs: every online row holds 4 transitions
+    buffer = MixedReplayBuffer(1000, OBS, ACT, device="cpu", n_envs=4, dataset=point_dataset, mode="buffer")
+    _fill(buffer, len(point_dataset) // 4, n_envs=4)
+    np.random.seed(1)
+    th.manual_seed(1)
+    share = np.mean([buffer.sample(256).is_offline.float().mean().item() for _ in range(40)])
+    expected = len(point_dataset) / (len(point_dataset) + 4 * (len(point_dataset) // 4))
+    assert abs(share - expected) < 0.05
+
+
+def test_abandoned_episodes_keep_unbounded_returns(point_dataset):
+    buffer = _buffer(point_dataset, gamma=0.5, offline_fraction=0.0)
+    _fill(buffer, 3, reward=1.0)  # an episode cut short by an env reset without a done
+    buffer.abandon_episodes()
+    _fill(buffer, 2, reward=2.0, done_every=2)
+    assert np.isneginf(buffer.mc_returns[:3, 0]).all()
+    np.testing.assert_allclose(buffer.mc_returns[3:5, 0], [3.0, 2.0])

@@ -125,11 +125,14 @@ class OfflineDataset:
         terminals = np.asarray(terminals).reshape(-1).astype(bool)
         timeouts = np.zeros_like(terminals) if timeouts is None else np.asarray(timeouts).reshape(-1).astype(bool)
         if next_observations is None:
-            if len(terminals) != len(observations) or len(timeouts) != len(observations):
-                raise ValueError(
-                    f"'terminals' ({len(terminals)}) and 'timeouts' ({len(timeouts)}) must have one entry per "
-                    f"observation ({len(observations)})."
-                )
+            lengths = {"actions": len(actions), "rewards": len(np.asarray(rewards).reshape(-1))}
+            lengths.update(terminals=len(terminals), timeouts=len(timeouts))
+            for name, length in lengths.items():
+                if length != len(observations):
+                    raise ValueError(
+                        f"The offline dataset's fields differ in length: 'observations' has {len(observations)} rows, "
+                        f"'{name}' has {length}."
+                    )
             # a row's successor is the next row; the last row of a time-limited episode has none, so it
             # is dropped (as D4RL's qlearning_dataset does) and the row before it closes the episode
             ends_here = terminals | timeouts
@@ -152,9 +155,7 @@ class OfflineDataset:
                 ref_min_score,
                 ref_max_score,
             )
-        return cls(
-            observations, actions, rewards, next_observations, terminals, timeouts, ref_min_score, ref_max_score
-        )
+        return cls(observations, actions, rewards, next_observations, terminals, timeouts, ref_min_score, ref_max_score)
 
     @classmethod
     def from_npz(cls, path: str | os.PathLike) -> "OfflineDataset":
@@ -186,8 +187,29 @@ class OfflineDataset:
             next_observations=arrays.get("next_observations"),
             **refs,
         )
-        dataset.source = path
+        dataset.source = os.path.abspath(path)
         return dataset
+
+    def to_npz(self, path: str | os.PathLike) -> str:
+        """
+        Write the dataset as D4RL-style arrays that :meth:`from_npz` reads back.
+
+        :param path: the file to write (``.npz``)
+        :return: the path written
+        """
+        path = os.fspath(path)
+        scores = (("ref_min_score", self.ref_min_score), ("ref_max_score", self.ref_max_score))
+        np.savez(
+            path,
+            observations=self.observations,
+            actions=self.actions,
+            rewards=self.rewards,
+            terminals=self.terminals,
+            timeouts=self.timeouts,
+            next_observations=self.next_observations,
+            **{key: value for key, value in scores if value is not None},
+        )
+        return path
 
     @classmethod
     def from_minari(cls, dataset_id_or_path: str | os.PathLike) -> "OfflineDataset":
@@ -217,9 +239,7 @@ class OfflineDataset:
         if isinstance(source, OfflineDataset):
             return source
         if not isinstance(source, (str, os.PathLike)):
-            raise ValueError(
-                f"'dataset' must be a Minari id, a path or an OfflineDataset, not {type(source).__name__}."
-            )
+            raise ValueError(f"'dataset' must be a Minari id, a path or an OfflineDataset, not {type(source).__name__}.")
         text = os.fspath(source)
         if text.endswith(".npz"):
             return cls.from_npz(text)
@@ -307,9 +327,15 @@ class OfflineDataset:
         :return: this dataset
         """
         np.clip(self.actions, action_space.low, action_space.high, out=self.actions)
+        # a saved model reads the source again: it must clip again
+        self.source_kwargs["clipped_to"] = (action_space.low.tolist(), action_space.high.tolist())
         return self
 
     # ------------------------------------------------------------------ pickling: a reference, not the arrays
+    def __deepcopy__(self, memo: dict[int, Any]) -> "OfflineDataset":
+        # the arrays are never modified after construction (except by clip_actions): copies share them
+        return self
+
     def __reduce__(self):
         if self.source is not None:
             return (_reload_dataset, (self.source, self.source_kwargs))
