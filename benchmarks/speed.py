@@ -304,22 +304,25 @@ def run_steps(args, threads: int) -> dict:
     th.set_num_threads(threads)
     dataset = synthetic_dataset(100_000)
     worker = None if args.skip_d3rlpy else D3rlpyWorker(threads)
-    variants = [(algo, precision) for algo in ("CalQL", "CQL") for precision in ("fp32", "bf16")]
+    # (algo, precision, fused): fused=False is the plain autograd critic, the code before issue 6's fast path
+    variants = [(algo, precision, True) for algo in ("CalQL", "CQL") for precision in ("fp32", "bf16")]
+    variants += [("CalQL", precision, False) for precision in ("fp32", "bf16")]
     models = {}
     for name, qf in CONFIGS.items():
-        for algo, precision in variants:
+        for algo, precision, fused in variants:
             model = make_model(algo, qf, precision, dataset)
+            model.critic.fused_kernels = model.critic_target.fused_kernels = fused
             model.pretrain(3)
-            models[(name, algo, precision)] = model
+            models[(name, algo, precision, fused)] = model
     samples: dict[str, list[float]] = {}
     loads = [load_average()]
     for round_index in range(args.rounds):
         for name, qf in CONFIGS.items():
             if worker is not None:
                 samples.setdefault(f"d3rlpy CalQL {name}", []).append(worker.steps_per_s(qf, args.d3rlpy_steps[name]))
-            for algo, precision in variants:
-                key = f"sb3_road {algo} {precision} {name}"
-                samples.setdefault(key, []).append(time_pretrain(models[(name, algo, precision)], args.steps[name]))
+            for algo, precision, fused in variants:
+                key = f"sb3_road {algo} {precision}{'' if fused else ' plain-autograd'} {name}"
+                samples.setdefault(key, []).append(time_pretrain(models[(name, algo, precision, fused)], args.steps[name]))
         loads.append(load_average())
         print(f"  round {round_index + 1}/{args.rounds} done, load {loads[-1]}", flush=True)
     if worker is not None:
