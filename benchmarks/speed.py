@@ -367,6 +367,38 @@ def table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def render(result: dict, json_name: str) -> str:
+    """The markdown of one run (the table of ``--update-readme``)."""
+    flags = result["cpu"].get("Flags", "").split()
+    relevant = [flag for flag in flags if flag.startswith(("avx512", "amx", "avx_vnni", "avx2", "fma"))]
+    text = [
+        f"Run {result['started_utc']} -> {result['finished_utc']}, `{result['command']}`, "
+        f"CPU: {result['cpu'].get('Model name')} "
+        f"({result['cpu'].get('CPU(s)')} CPUs), torch {result['cpu'].get('torch')}; "
+        f"load average at start {result['load_at_start']}, "
+        f"at end {result['load_at_end']}. One step = {result['step_gflop']['256x2']:.1f} GFLOP (Q 256x2), "
+        f"{result['step_gflop']['256x4']:.1f} GFLOP (Q 256x4). Raw data: `benchmarks/results/{json_name}`.",
+        f"CPU flags (lscpu; the vector and matrix ones): {' '.join(relevant)}; torch.backends.mkldnn available: "
+        f"{result.get('mkldnn_available', 'not recorded')}.",
+        table(result),
+    ]
+    if "buffer_sample" in result:
+        b, m, o = result["buffer_sample"], result["dataset_memory"], result["online_loop"]
+        text.append(
+            f"\n| other measurement | value |\n| --- | --- |\n"
+            f"| SB3 `ReplayBuffer.sample(256)`, 1M transitions | {b['sb3_replay_buffer_us']:.0f} µs |\n"
+            f"| `MixedReplayBuffer.sample(256)`, offline only (pre-training), 1M offline | "
+            f"{b['mixed_offline_only_us']:.0f} µs |\n"
+            f"| `MixedReplayBuffer.sample(256)`, m = 0.5, 1M offline + 500k online | {b['mixed_half_offline_us']:.0f} µs |\n"
+            f"| 1M-transition dataset: raw arrays | {m['raw_arrays_mib']:.0f} MiB |\n"
+            f"| peak RSS growth loading it (npz -> OfflineDataset -> MixedReplayBuffer) | {m['peak_rss_growth_mib']:.0f} MiB "
+            f"= {m['peak_ratio']:.2f}x raw (after: {m['final_rss_growth_mib']:.0f} MiB) |\n"
+            f"| online loop outside `train()`, per env step (no-op env of door sizes, CalQL 256x2, gradient_steps=0) | "
+            f"{o['sb3_road_calql_us_per_env_step']:.0f} µs (plain SB3 SAC, same loop: {o['sb3_sac_us_per_env_step']:.0f} µs) |"
+        )
+    return "\n".join(text)
+
+
 def update_readme(text: str) -> None:
     path = HERE / "README.md"
     content = path.read_text()
@@ -385,7 +417,15 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="fewer steps and rounds, skip memory/loop parts")
     parser.add_argument("--skip-d3rlpy", action="store_true")
     parser.add_argument("--update-readme", action="store_true")
+    parser.add_argument("--render", metavar="JSON", help="only re-render the table of an earlier results file")
     args = parser.parse_args()
+    if args.render:
+        path = Path(args.render)
+        markdown = render(json.loads(path.read_text()), path.name)
+        print(markdown)
+        if args.update_readme:
+            update_readme(markdown)
+        return
     args.steps = {"256x2": 20, "256x4": 10}
     args.d3rlpy_steps = {"256x2": 10, "256x4": 6}
     if args.quick:
@@ -398,6 +438,7 @@ def main() -> None:
         "started_utc": started.isoformat(timespec="seconds"),
         "cpu": cpu_info(),
         "load_at_start": load_average(),
+        "mkldnn_available": th.backends.mkldnn.is_available(),
         "config": "CalQL/CQL, obs 39, act 28, policy 256x2, batch 256, 10 actions, Lagrange on; synthetic dataset",
     }
     dataset = synthetic_dataset(10_000)
@@ -421,29 +462,7 @@ def main() -> None:
     out = HERE / "results" / f"speed-{started.strftime('%Y%m%dT%H%M%SZ')}.json"
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
-    text = [
-        f"Run {result['started_utc']} -> {result['finished_utc']}, `{result['command']}`, "
-        f"CPU: {result['cpu'].get('Model name')} "
-        f"({result['cpu'].get('CPU(s)')} CPUs), torch {th.__version__}; load average at start {result['load_at_start']}, "
-        f"at end {result['load_at_end']}. One step = {result['step_gflop']['256x2']:.1f} GFLOP (Q 256x2), "
-        f"{result['step_gflop']['256x4']:.1f} GFLOP (Q 256x4). Raw data: `benchmarks/results/{out.name}`.",
-        table(result),
-    ]
-    if "buffer_sample" in result:
-        b, m, o = result["buffer_sample"], result["dataset_memory"], result["online_loop"]
-        text.append(
-            f"\n| other measurement | value |\n| --- | --- |\n"
-            f"| SB3 `ReplayBuffer.sample(256)`, 1M transitions | {b['sb3_replay_buffer_us']:.0f} µs |\n"
-            f"| `MixedReplayBuffer.sample(256)`, offline only (pre-training), 1M offline | "
-            f"{b['mixed_offline_only_us']:.0f} µs |\n"
-            f"| `MixedReplayBuffer.sample(256)`, m = 0.5, 1M offline + 500k online | {b['mixed_half_offline_us']:.0f} µs |\n"
-            f"| 1M-transition dataset: raw arrays | {m['raw_arrays_mib']:.0f} MiB |\n"
-            f"| peak RSS growth loading it (npz -> OfflineDataset -> MixedReplayBuffer) | {m['peak_rss_growth_mib']:.0f} MiB "
-            f"= {m['peak_ratio']:.2f}x raw (after: {m['final_rss_growth_mib']:.0f} MiB) |\n"
-            f"| online loop outside `train()`, per env step (no-op env of door sizes, CalQL 256x2, gradient_steps=0) | "
-            f"{o['sb3_road_calql_us_per_env_step']:.0f} µs (plain SB3 SAC, same loop: {o['sb3_sac_us_per_env_step']:.0f} µs) |"
-        )
-    markdown = "\n".join(text)
+    markdown = render(result, out.name)
     print(markdown)
     (HERE / "results" / "speed-latest.md").write_text(markdown + "\n")
     if args.update_readme:
