@@ -307,11 +307,15 @@ def run_steps(args, threads: int) -> dict:
     # (algo, precision, fused): fused=False is the plain autograd critic, the code before issue 6's fast path
     variants = [(algo, precision, True) for algo in ("CalQL", "CQL") for precision in ("fp32", "bf16")]
     variants += [("CalQL", precision, False) for precision in ("fp32", "bf16")]
+    if threads == 2:
+        # two cores as two critic threads (torch itself at one thread): EnsembleCritic.parallel_members
+        variants += [(algo, "bf16", "parallel") for algo in ("CalQL", "CQL")]
     models = {}
     for name, qf in CONFIGS.items():
         for algo, precision, fused in variants:
             model = make_model(algo, qf, precision, dataset)
-            model.critic.fused_kernels = model.critic_target.fused_kernels = fused
+            model.critic.fused_kernels = model.critic_target.fused_kernels = bool(fused)
+            model.critic.parallel_members = model.critic_target.parallel_members = fused == "parallel"
             model.pretrain(3)
             models[(name, algo, precision, fused)] = model
     samples: dict[str, list[float]] = {}
@@ -321,8 +325,12 @@ def run_steps(args, threads: int) -> dict:
             if worker is not None:
                 samples.setdefault(f"d3rlpy CalQL {name}", []).append(worker.steps_per_s(qf, args.d3rlpy_steps[name]))
             for algo, precision, fused in variants:
-                key = f"sb3_road {algo} {precision}{'' if fused else ' plain-autograd'} {name}"
+                suffix = {True: "", False: " plain-autograd", "parallel": " critics-on-2-threads"}[fused]
+                key = f"sb3_road {algo} {precision}{suffix} {name}"
+                if fused == "parallel":
+                    th.set_num_threads(1)
                 samples.setdefault(key, []).append(time_pretrain(models[(name, algo, precision, fused)], args.steps[name]))
+                th.set_num_threads(threads)
         loads.append(load_average())
         print(f"  round {round_index + 1}/{args.rounds} done, load {loads[-1]}", flush=True)
     if worker is not None:

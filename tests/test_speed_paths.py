@@ -140,3 +140,22 @@ def test_auto_precision_follows_the_hardware():
     assert resolve_precision("auto", th.device("cpu")) == cpu_supports_bf16()
     assert resolve_precision("fp32", th.device("cpu")) is False
     assert resolve_precision("bf16", th.device("cpu")) is True
+
+
+@needs_fused
+def test_critics_on_two_threads_compute_the_same(point_env, point_dataset):
+    critic = _model(CQL, point_env, point_dataset, net_arch=(32, 32)).critic
+    obs, actions = _inputs()
+    threads = th.get_num_threads()
+    th.set_num_threads(1)  # the two-thread path is used with one torch thread only
+    try:
+        results = []
+        for parallel in (False, True):
+            critic.parallel_members = parallel
+            results.append(_q_and_grads(critic, obs, actions, fused=True, bf16=True))
+    finally:
+        th.set_num_threads(threads)
+    (q_serial, grads_serial), (q_parallel, grads_parallel) = results
+    assert th.equal(q_serial, q_parallel)
+    for serial, parallel in zip(grads_serial, grads_parallel, strict=True):
+        assert th.equal(serial, parallel)

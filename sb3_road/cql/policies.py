@@ -1,6 +1,8 @@
 """Policies of CQL and Cal-QL: SAC's actor with sampling helpers, and both critics as one batched ensemble."""
 
 import math
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import torch as th
@@ -84,6 +86,19 @@ def _output_layer(hidden: th.Tensor, weight_parts: th.Tensor) -> th.Tensor:
     return (first.float() + residual.float()).sum(dim=1)
 
 
+_MEMBER_POOL: ThreadPoolExecutor | None = None
+
+
+def _map_members(function: Callable[[int], Any], n_members: int, parallel: bool) -> list[Any]:
+    """``[function(0), ..., function(n - 1)]``, on two threads when ``parallel`` (oneDNN's kernels release the GIL)."""
+    global _MEMBER_POOL
+    if not parallel or n_members < 2:
+        return [function(member) for member in range(n_members)]
+    if _MEMBER_POOL is None:
+        _MEMBER_POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="sb3_road-critic")
+    return list(_MEMBER_POOL.map(function, range(n_members)))
+
+
 def _relu_backward_(grad: th.Tensor, output: th.Tensor) -> th.Tensor:
     """ReLU's backward in place: zero ``grad`` where the ReLU's ``output`` is 0 (no new (B * K, H) tensor)."""
     return th.ops.aten.threshold_backward.grad_input(grad, output, 0, grad_input=grad)
@@ -103,7 +118,9 @@ class _FusedEnsembleMLP(th.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, features, actions, obs_weight, action_weight, input_bias, out_weight, out_bias, dtype, n_hidden, *params):  # type: ignore[override]
+    def forward(  # type: ignore[override]
+        ctx, features, actions, obs_weight, action_weight, input_bias, out_weight, out_bias, dtype, parallel, n_hidden, *params
+    ):
         op = _LINEAR_POINTWISE
         weights, biases = params[:n_hidden], params[n_hidden:]
         batch, n_actions = actions.shape[:2]
@@ -122,15 +139,19 @@ class _FusedEnsembleMLP(th.autograd.Function):
         biases_c = [bias.to(dtype) for bias in biases]
         out_parts = out_weight if dtype == th.float32 else split_bf16(out_weight)
         n_critics = obs_weight.shape[0]
-        q_values = []
-        saved: list[th.Tensor] = []
-        for member in range(n_critics):
+
+        def member_forward(member: int) -> tuple[th.Tensor, list[th.Tensor]]:
             hidden = op(inputs, first_weight[member].T, None, "relu", [], "")
-            saved.append(hidden)
+            hiddens = [hidden]
             for weight, bias in zip(weights_c, biases_c, strict=True):
                 hidden = op(hidden, weight[member].T, bias[member, 0], "relu", [], "")
-                saved.append(hidden)
-            q_values.append(_output_layer(hidden, out_parts[member]) + out_bias[member, 0, 0])
+                hiddens.append(hidden)
+            return _output_layer(hidden, out_parts[member]) + out_bias[member, 0, 0], hiddens
+
+        results = _map_members(member_forward, n_critics, parallel)
+        q_values = [q for q, _ in results]
+        saved = [hidden for _, hiddens in results for hidden in hiddens]
+        ctx.parallel = parallel
         ctx.dtype = dtype
         ctx.shape = (n_critics, batch, n_actions, obs_dim, n_hidden)
         ctx.save_for_backward(inputs, obs_weight, out_weight, *weights_c, *saved)
@@ -153,8 +174,8 @@ class _FusedEnsembleMLP(th.autograd.Function):
         grad_weights = [grad_q.new_empty(weight.shape) for weight in weights_c]
         grad_biases = [grad_q.new_empty(n_critics, 1, weight.shape[2]) for weight in weights_c]
         grad_out_bias = grad_q.sum(dim=1, keepdim=True)
-        grad_features = None
-        for member in range(n_critics):
+
+        def member_backward(member: int) -> th.Tensor | None:
             hiddens = saved[member * layers : (member + 1) * layers]
             grad = grad_q[member].to(dtype)
             grad_out_weight[member] = (hiddens[-1].T @ grad).float()
@@ -166,9 +187,12 @@ class _FusedEnsembleMLP(th.autograd.Function):
                 grad_hidden = op(grad_pre, weights_c[index][member], None, "none", [], "")
             grad_pre = _relu_backward_(grad_hidden, hiddens[0])
             grad_first[member] = (inputs.T @ grad_pre).float()
-            if ctx.needs_input_grad[0]:
-                per_state = grad_pre.view(batch, n_actions, width).sum(dim=1).float() @ obs_weight[member].T
-                grad_features = per_state if grad_features is None else grad_features + per_state
+            if not ctx.needs_input_grad[0]:
+                return None
+            return grad_pre.view(batch, n_actions, width).sum(dim=1).float() @ obs_weight[member].T
+
+        per_member = _map_members(member_backward, n_critics, ctx.parallel)
+        grad_features = None if per_member[0] is None else th.stack(per_member).sum(dim=0)
         grad_obs_weight, grad_action_weight = grad_first[:, :obs_dim], grad_first[:, obs_dim:-1]
         grad_input_bias = grad_first[:, -1:]
         return (
@@ -179,6 +203,7 @@ class _FusedEnsembleMLP(th.autograd.Function):
             grad_input_bias,
             grad_out_weight,
             grad_out_bias,
+            None,
             None,
             None,
             *grad_weights,
@@ -306,6 +331,8 @@ class EnsembleCritic(BaseModel):
         self.use_bf16 = False
         # oneDNN's fused kernels for the many-action calls on CPU (see _FusedEnsembleMLP); False: plain autograd
         self.fused_kernels = True
+        # opt-in: with one torch thread, the fused path runs the critics on two threads (see docs/speed.md)
+        self.parallel_members = False
         sizes = [*net_arch, 1]
         self.obs_weight = nn.Parameter(th.empty(n_critics, features_dim, sizes[0]))
         self.action_weight = nn.Parameter(th.empty(n_critics, action_dim, sizes[0]))
@@ -370,6 +397,7 @@ class EnsembleCritic(BaseModel):
                 self.weights[-1],
                 self.biases[-1],
                 th.bfloat16 if self.use_bf16 else th.float32,
+                self.parallel_members and th.get_num_threads() == 1,
                 len(self.weights) - 1,
                 *self.weights[:-1],
                 *self.biases[:-1],
