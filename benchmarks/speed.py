@@ -369,7 +369,7 @@ def table(result: dict) -> str:
                 row += [
                     f"{value:.2f}",
                     f"{value / reference:.2f}x" if reference else "-",
-                    f"{100 * gflops / peak[dtype]:.0f}% ({dtype[:4]})",
+                    f"{100 * gflops / peak[dtype]:.0f}% ({'bf16' if dtype == 'bfloat16' else 'fp32'})",
                 ]
             lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
