@@ -66,7 +66,7 @@ def run(seed: int, precision: str, steps: int, every: int) -> dict:
         curve[checkpoint] = float(dataset.normalized_score(success))
     buffer = model.replay_buffer
     with th.no_grad():
-        data = buffer._offline  # type: ignore[union-attr]
+        data = {key: th.as_tensor(value) for key, value in buffer._offline.items()}  # type: ignore[union-attr]
         q = model.critic.q_values(data["observations"], data["actions"]).min(dim=0).values
     finite = th.isfinite(data["mc_returns"])
     return {

@@ -116,7 +116,7 @@ def test_online_mc_returns_are_filled_when_the_episode_ends(point_dataset):
 def test_offline_mc_returns_use_scaled_rewards_and_the_sparse_rule():
     dataset = make_point_dataset()
     buffer = MixedReplayBuffer(10, OBS, ACT, device="cpu", dataset=dataset, gamma=0.99, reward_scale=10.0, reward_bias=-5.0)
-    returns = buffer._offline["mc_returns"].squeeze(1).numpy()
+    returns = buffer._offline["mc_returns"][:, 0]
     starts, ends = dataset.episode_starts, dataset.episode_ends
     failed = [i for i in range(dataset.num_episodes) if dataset.rewards[starts[i] : ends[i]].sum() == 0]
     succeeded = [i for i in range(dataset.num_episodes) if i not in failed]
@@ -142,7 +142,7 @@ def test_actions_are_rescaled_to_unit_box_like_sb3():
     dataset = make_point_dataset(action_high=2.0)
     action_space = spaces.Box(-2, 2, (2,), np.float32)
     buffer = MixedReplayBuffer(10, OBS, action_space, device="cpu", dataset=dataset)
-    np.testing.assert_allclose(buffer._offline["actions"].numpy(), dataset.actions / 2.0, atol=1e-6)
+    np.testing.assert_allclose(buffer._offline["actions"], dataset.actions / 2.0, atol=1e-6)
 
 
 def test_vec_normalize_normalizes_offline_and_online_at_sample_time(point_dataset):
@@ -173,9 +173,9 @@ def test_spaces_mismatch_is_reported_at_construction(point_dataset):
 
 def test_offline_data_is_held_once(point_dataset):
     buffer = _buffer(point_dataset)
-    # on CPU the tensors share memory with the dataset's arrays
-    assert buffer._offline["observations"].data_ptr() == point_dataset.observations.ctypes.data
-    assert buffer._offline["next_observations"].data_ptr() == point_dataset.next_observations.ctypes.data
+    # the buffer uses the dataset's arrays themselves
+    assert np.shares_memory(buffer._offline["observations"], point_dataset.observations)
+    assert np.shares_memory(buffer._offline["next_observations"], point_dataset.next_observations)
 
 
 def test_pickled_buffer_carries_a_reference_not_the_arrays(tmp_path):

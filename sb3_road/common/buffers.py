@@ -48,8 +48,8 @@ class MixedReplayBuffer(ReplayBuffer):
     offline data and the online data, as if the online buffer had been filled with the dataset;
     the offline data is never evicted.
 
-    The offline part is read once and held in memory as tensors (on CPU they share memory with the
-    dataset's arrays); the online part is SB3's ring buffer. Observations and rewards are stored
+    The offline part is read once and held in memory as the dataset's own arrays (no copy); the online part is
+    SB3's ring buffer. A batch is gathered from both straight into one array per field. Observations and rewards are stored
     raw and normalised at sample time when a ``VecNormalize`` is given, as SB3 does. Offline actions
     are rescaled to [-1, 1] like the actions SB3 stores. Rewards of both parts are transformed
     identically at sample time: ``reward_scale * r + reward_bias``.
@@ -143,7 +143,7 @@ class MixedReplayBuffer(ReplayBuffer):
             )
             self.dataset: OfflineDataset | MissingDataset = dataset
             self.failure_reward = None
-            self._offline: dict[str, th.Tensor] = {}
+            self._offline = {}
             return
         self.set_dataset(OfflineDataset.load(dataset))
 
@@ -176,8 +176,8 @@ class MixedReplayBuffer(ReplayBuffer):
             "rewards": dataset.rewards[:, None],
             "mc_returns": mc_returns[:, None],
         }
-        # as_tensor shares memory with the arrays on CPU: the offline data is held once
-        self._offline = {key: th.as_tensor(value, device=self.device) for key, value in tensors.items()}
+        # the dataset's own arrays (no copy, except rescaled actions): the offline data is held once
+        self._offline: dict[str, np.ndarray] = {key: np.ascontiguousarray(value) for key, value in tensors.items()}
 
     @property
     def offline_size(self) -> int:
@@ -269,51 +269,64 @@ class MixedReplayBuffer(ReplayBuffer):
         :param env: a ``VecNormalize`` to normalise observations and rewards with, or None
         :return: the batch, offline rows first
         """
-        n_offline, online_inds, env_indices = self._batch_split(batch_size)
-        parts = []
-        if n_offline > 0:
-            if not self._offline:
-                raise ValueError(
-                    "The buffer has no offline data (its dataset was not saved with the model) but the batch needs "
-                    f"{n_offline} offline rows: call model.replay_buffer.set_dataset(dataset) or set offline_fraction=0."
-                )
-            parts.append(self._offline_samples(n_offline, env))
-        if online_inds is not None and len(online_inds) > 0:
-            parts.append(self._online_samples(online_inds, env_indices, env))
-        if len(parts) == 1:
-            fields = list(parts[0])
-        else:
-            fields = [th.cat(columns, dim=0) for columns in zip(*parts)]
-        observations, actions, next_observations, dones, rewards, mc_returns = fields
-        rewards = rewards * self.reward_scale + self.reward_bias
-        is_offline = th.zeros((batch_size, 1), dtype=th.bool, device=self.device)
-        is_offline[:n_offline] = True
-        return MixedReplayBufferSamples(observations, actions, next_observations, dones, rewards, None, mc_returns, is_offline)
-
-    def _offline_samples(self, n: int, env: VecNormalize | None) -> tuple[th.Tensor, ...]:
-        inds = th.randint(0, self.offline_size, (n,), device=self.device)
-        data = self._offline
-        observations = data["observations"][inds]
-        next_observations = data["next_observations"][inds]
-        rewards = data["rewards"][inds]
-        if env is not None:
-            observations = self.to_torch(self._normalize_obs(observations.cpu().numpy(), env))
-            next_observations = self.to_torch(self._normalize_obs(next_observations.cpu().numpy(), env))
-            rewards = self.to_torch(self._normalize_reward(rewards.cpu().numpy(), env))
-        return observations, data["actions"][inds], next_observations, data["dones"][inds], rewards, data["mc_returns"][inds]
-
-    def _online_samples(
-        self, batch_inds: np.ndarray, env_indices: np.ndarray, env: VecNormalize | None
-    ) -> tuple[th.Tensor, ...]:
-        data = (
-            self._normalize_obs(self.observations[batch_inds, env_indices, :], env),
-            self.actions[batch_inds, env_indices, :],
-            self._normalize_obs(self.next_observations[batch_inds, env_indices, :], env),
-            (self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])).reshape(-1, 1),
-            self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env),
-            self.mc_returns[batch_inds, env_indices].reshape(-1, 1),
+        n_offline, online_rows, online_envs = self._batch_split(batch_size)
+        if n_offline > 0 and not self._offline:
+            raise ValueError(
+                "The buffer has no offline data (its dataset was not saved with the model) but the batch needs "
+                f"{n_offline} offline rows: call model.replay_buffer.set_dataset(dataset) or set offline_fraction=0."
+            )
+        # each field is gathered straight into one array: offline rows [:n_offline], online rows after them
+        offline_inds = np.random.randint(0, self.offline_size, size=n_offline) if n_offline > 0 else None
+        flat = None if online_rows is None else online_rows * self.n_envs + online_envs
+        n_obs = self.obs_shape[0]
+        observations = self._gather("observations", self.observations.reshape(-1, n_obs), offline_inds, flat, batch_size)
+        next_observations = self._gather(
+            "next_observations", self.next_observations.reshape(-1, n_obs), offline_inds, flat, batch_size
         )
-        return tuple(self.to_torch(array) for array in data)
+        actions = self._gather("actions", self.actions.reshape(-1, self.action_dim), offline_inds, flat, batch_size)
+        rewards = self._gather("rewards", self.rewards.reshape(-1, 1), offline_inds, flat, batch_size)
+        mc_returns = self._gather("mc_returns", self.mc_returns.reshape(-1, 1), offline_inds, flat, batch_size)
+        dones = self._gather("dones", self.dones.reshape(-1, 1), offline_inds, flat, batch_size)
+        if flat is not None:
+            # only terminations end the bootstrap, not time limits (as SB3's handle_timeout_termination)
+            dones[n_offline:] *= 1.0 - self.timeouts.reshape(-1, 1)[flat]
+        if env is not None:
+            observations = self._normalize_obs(observations, env).astype(np.float32, copy=False)
+            next_observations = self._normalize_obs(next_observations, env).astype(np.float32, copy=False)
+            rewards = self._normalize_reward(rewards, env).astype(np.float32, copy=False)
+        rewards = rewards * np.float32(self.reward_scale) + np.float32(self.reward_bias)
+        is_offline = np.zeros((batch_size, 1), dtype=bool)
+        is_offline[:n_offline] = True
+        tensors = (observations, actions, next_observations, dones, rewards)
+        observations, actions, next_observations, dones, rewards = (self._tensor(array) for array in tensors)
+        return MixedReplayBufferSamples(
+            observations,
+            actions,
+            next_observations,
+            dones,
+            rewards,
+            None,
+            self._tensor(mc_returns),
+            self._tensor(is_offline),
+        )
+
+    def _gather(
+        self, name: str, online: np.ndarray, offline_inds: np.ndarray | None, online_flat: np.ndarray | None, size: int
+    ) -> np.ndarray:
+        """One field of a batch: the offline rows, then the online rows, in one float32 array."""
+        out = np.empty((size, online.shape[1]), dtype=np.float32)
+        n_offline = 0
+        if offline_inds is not None:
+            n_offline = len(offline_inds)
+            np.take(self._offline[name], offline_inds, axis=0, out=out[:n_offline])
+        if online_flat is not None and n_offline < size:
+            out[n_offline:] = online[online_flat]
+        return out
+
+    def _tensor(self, array: np.ndarray) -> th.Tensor:
+        # the batch arrays are fresh: share them with torch instead of copying (SB3's to_torch copies)
+        tensor = th.from_numpy(array)
+        return tensor if self.device.type == "cpu" else tensor.to(self.device)
 
     # ------------------------------------------------------------------ pickling (save_replay_buffer)
     def __getstate__(self) -> dict[str, Any]:
