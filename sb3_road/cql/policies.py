@@ -1,5 +1,6 @@
 """Policies of CQL and Cal-QL: SAC's actor with sampling helpers, and both critics as one batched ensemble."""
 
+import itertools
 import math
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -337,7 +338,7 @@ class EnsembleCritic(BaseModel):
         self.obs_weight = nn.Parameter(th.empty(n_critics, features_dim, sizes[0]))
         self.action_weight = nn.Parameter(th.empty(n_critics, action_dim, sizes[0]))
         self.input_bias = nn.Parameter(th.empty(n_critics, 1, sizes[0]))
-        self.weights = nn.ParameterList(nn.Parameter(th.empty(n_critics, i, o)) for i, o in zip(sizes[:-1], sizes[1:]))
+        self.weights = nn.ParameterList(nn.Parameter(th.empty(n_critics, i, o)) for i, o in itertools.pairwise(sizes))
         self.biases = nn.ParameterList(nn.Parameter(th.empty(n_critics, 1, o)) for o in sizes[1:])
         self._init_weights(features_dim + action_dim)
 
