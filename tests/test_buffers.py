@@ -210,3 +210,17 @@ def test_abandoned_episodes_keep_unbounded_returns(point_dataset):
     _fill(buffer, 2, reward=2.0, done_every=2)
     assert np.isneginf(buffer.mc_returns[:3, 0]).all()
     np.testing.assert_allclose(buffer.mc_returns[3:5, 0], [3.0, 2.0])
+
+
+def test_multi_dimensional_box_observations():
+    rng = np.random.default_rng(0)
+    n = 30
+    observations = rng.standard_normal((n, 2, 3)).astype(np.float32)
+    dataset = OfflineDataset(
+        observations, rng.uniform(-1, 1, (n, 2)), np.zeros(n), observations, np.zeros(n, bool), np.arange(n) % 10 == 9
+    )
+    space = spaces.Box(-np.inf, np.inf, (2, 3), np.float32)
+    buffer = MixedReplayBuffer(10, space, ACT, device="cpu", dataset=dataset, offline_fraction=0.5)
+    buffer.add(np.ones((1, 2, 3)), np.ones((1, 2, 3)), np.zeros((1, 2)), np.zeros(1), np.zeros(1), [{}])
+    batch = buffer.sample(8)
+    assert batch.observations.shape == (8, 2, 3) and (batch.observations[4:] == 1.0).all()

@@ -278,10 +278,10 @@ class MixedReplayBuffer(ReplayBuffer):
         # each field is gathered straight into one array: offline rows [:n_offline], online rows after them
         offline_inds = np.random.randint(0, self.offline_size, size=n_offline) if n_offline > 0 else None
         flat = None if online_rows is None else online_rows * self.n_envs + online_envs
-        n_obs = self.obs_shape[0]
-        observations = self._gather("observations", self.observations.reshape(-1, n_obs), offline_inds, flat, batch_size)
+        obs_shape = self.obs_shape
+        observations = self._gather("observations", self.observations.reshape(-1, *obs_shape), offline_inds, flat, batch_size)
         next_observations = self._gather(
-            "next_observations", self.next_observations.reshape(-1, n_obs), offline_inds, flat, batch_size
+            "next_observations", self.next_observations.reshape(-1, *obs_shape), offline_inds, flat, batch_size
         )
         actions = self._gather("actions", self.actions.reshape(-1, self.action_dim), offline_inds, flat, batch_size)
         rewards = self._gather("rewards", self.rewards.reshape(-1, 1), offline_inds, flat, batch_size)
@@ -314,7 +314,7 @@ class MixedReplayBuffer(ReplayBuffer):
         self, name: str, online: np.ndarray, offline_inds: np.ndarray | None, online_flat: np.ndarray | None, size: int
     ) -> np.ndarray:
         """One field of a batch: the offline rows, then the online rows, in one float32 array."""
-        out = np.empty((size, online.shape[1]), dtype=np.float32)
+        out = np.empty((size, *online.shape[1:]), dtype=np.float32)
         n_offline = 0
         if offline_inds is not None:
             n_offline = len(offline_inds)
