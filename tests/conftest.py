@@ -60,6 +60,20 @@ def make_point_dataset(n_episodes: int = 20, seed: int = 0, action_high: float =
     )
 
 
+#: PointEnv under a gymnasium id, for the config / CLI / rl-zoo3 paths that take env ids
+POINT_ENV_ID = "sb3_road_test/Point-v0"
+if POINT_ENV_ID not in gym.registry:
+    gym.register(POINT_ENV_ID, entry_point=PointEnv)
+
+
+@pytest.fixture
+def npz_dataset(tmp_path):
+    """A small PointEnv dataset written as an .npz file (with reference scores 0 and 1); its path."""
+    path = str(tmp_path / "point.npz")
+    make_point_dataset(n_episodes=10).to_npz(path)
+    return path
+
+
 @pytest.fixture
 def point_env():
     return PointEnv()

@@ -1,35 +1,24 @@
 import csv
 import os
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
 import yaml
-from tests.conftest import PointEnv, make_point_dataset
+from tests.conftest import POINT_ENV_ID, PointEnv, make_point_dataset
 
 from sb3_road import CalQL
 from sb3_road.cli import main
 
 th.set_num_threads(1)
 
-ENV_ID = "sb3_road_test/Point-v0"
-if ENV_ID not in gym.registry:
-    gym.register(ENV_ID, entry_point=PointEnv)
+ENV_ID = POINT_ENV_ID
 
 TINY = [
     "-p", "batch_size=16",
     "-p", "cql_n_actions=2",
     "-p", "policy_kwargs={net_arch: {pi: [16, 16], qf: [16, 16]}}",
 ]  # fmt: skip
-
-
-@pytest.fixture
-def npz_dataset(tmp_path):
-    dataset = make_point_dataset(n_episodes=10)
-    path = str(tmp_path / "point.npz")
-    dataset.to_npz(path)
-    return path
 
 
 def read_progress(run_dir):

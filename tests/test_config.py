@@ -1,10 +1,9 @@
 import os
 
-import gymnasium as gym
 import pytest
 import torch as th
 import yaml
-from tests.conftest import PointEnv, make_point_dataset
+from tests.conftest import POINT_ENV_ID, PointEnv
 from sb3_contrib import TQC
 from stable_baselines3 import SAC, TD3
 
@@ -13,21 +12,10 @@ from sb3_road.common.callbacks import MixingCallback
 from sb3_road.config import build_model, load_config_file, parse_overrides, parse_value, resolve_config
 from sb3_road.mixing import UCB, Fixed
 
-ENV_ID = "sb3_road_test/Point-v0"
+ENV_ID = POINT_ENV_ID
 ZOO_DIR = os.path.join(os.path.dirname(os.path.dirname(__file__)), "zoo_configs")
 
 th.set_num_threads(1)  # a few shared cores: more threads are slower
-
-if ENV_ID not in gym.registry:
-    gym.register(ENV_ID, entry_point=PointEnv)
-
-
-@pytest.fixture
-def npz_dataset(tmp_path):
-    dataset = make_point_dataset(n_episodes=10)
-    path = str(tmp_path / "point.npz")
-    dataset.to_npz(path)
-    return path
 
 
 def tiny(dataset, **kwargs):

@@ -1,11 +1,10 @@
 import glob
 import os
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from tests.conftest import PointEnv, make_point_dataset
+from tests.conftest import POINT_ENV_ID, PointEnv
 
 from sb3_road import CQL, CalQL, MixedReplayBuffer
 from sb3_road.mixing import UCB
@@ -16,16 +15,12 @@ from sb3_road import zoo  # noqa: E402
 
 th.set_num_threads(1)
 
-ENV_ID = "sb3_road_test/Point-v0"
-if ENV_ID not in gym.registry:
-    gym.register(ENV_ID, entry_point=PointEnv)
+ENV_ID = POINT_ENV_ID
 
 
 @pytest.fixture
-def zoo_config(tmp_path):
-    dataset = make_point_dataset(n_episodes=10)
-    path = str(tmp_path / "point.npz")
-    dataset.to_npz(path)
+def zoo_config(tmp_path, npz_dataset):
+    path = npz_dataset
     config = tmp_path / "calql.yml"
     config.write_text(f"""
 {ENV_ID}:
