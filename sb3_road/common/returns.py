@@ -35,16 +35,9 @@ def discounted_returns_to_go(
     if failure_reward is not None and np.all(rewards == failure_reward):
         return np.full(length, failure_reward / (1.0 - gamma), dtype=np.float32)
     returns = np.empty(length, dtype=np.float64)
-    tail = 0.0
-    if not terminated and timeout_bootstrap:
-        tail = rewards[-1] / (1.0 - gamma)
-        # the last step's own reward is part of the infinite tail
-        returns[-1] = tail
-        start = length - 2
-        tail = returns[-1]
-    else:
-        start = length - 1
-    for t in range(start, -1, -1):
+    # the return after the last step: nothing, or (bootstrapped) its reward repeated forever, r_T / (1 - gamma)
+    tail = rewards[-1] / (1.0 - gamma) if timeout_bootstrap and not terminated else 0.0
+    for t in range(length - 1, -1, -1):
         tail = rewards[t] + gamma * tail
         returns[t] = tail
     return returns.astype(np.float32)
