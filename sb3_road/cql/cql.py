@@ -10,6 +10,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.utils import FloatSchedule, configure_logger, polyak_update, update_learning_rate
 from stable_baselines3.sac import SAC
 
+from sb3_road.common.allocator import keep_freed_memory
 from sb3_road.common.buffers import MixedReplayBuffer
 from sb3_road.common.precision import resolve_precision
 from sb3_road.cql.policies import CQLActor, CQLPolicy, MlpPolicy
@@ -203,6 +204,9 @@ class CQL(SAC):
             self.log_alpha_prime = th.ones(1, device=self.device, requires_grad=True)
             self.alpha_prime_optimizer = th.optim.Adam([self.log_alpha_prime], lr=self.critic_lr_schedule(1))
         use_bf16 = resolve_precision(self.precision, self.device)
+        if self.device.type == "cpu":
+            # the step's activations are freed and reallocated every step: keep that memory mapped (no page faults)
+            keep_freed_memory()
         self.critic.use_bf16 = use_bf16
         self.critic_target.use_bf16 = use_bf16
 
