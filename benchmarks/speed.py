@@ -9,7 +9,8 @@ The first run creates ``benchmarks/.venv-d3rlpy`` (git-ignored) with d3rlpy 2.8.
 project's; d3rlpy never enters sb3_road's own environment. Then, interleaved in rounds so that the shared CPU's
 load hits every implementation alike, it measures:
 
-- d3rlpy ``CalQL.fit`` steps/s and sb3_road ``CalQL`` / ``CQL`` ``pretrain`` steps/s, fp32 and bf16, for
+- d3rlpy ``CalQL.fit`` steps/s (as it runs by default, and again with the glibc malloc settings that sb3_road
+  applies to its own process, see ``sb3_road/common/allocator.py``) and sb3_road ``CalQL`` / ``CQL`` ``pretrain`` steps/s, fp32 and bf16, for
   Q 256x2 and Q 256x4 (policy 256x2, batch 256, 10 actions, Lagrange on, Adroit-door sizes obs 39, act 28);
 - the machine's fp32 and bf16 matmul rate (GFLOP/s) and the share of it each step reaches (FLOPs counted by
   ``torch.utils.flop_counter`` on one step);
@@ -43,9 +44,19 @@ sys.path.insert(0, str(HERE))
 
 from profile_step import ACT_DIM, OBS_DIM, DoorSizedEnv, synthetic_dataset  # noqa: E402
 
+from sb3_road.common import allocator  # noqa: E402
+
 VENV = HERE / ".venv-d3rlpy"
 D3RLPY_VERSION = "2.8.1"
 CONFIGS = {"256x2": [256, 256], "256x4": [256, 256, 256, 256]}
+# d3rlpy run a second time with the allocator settings sb3_road applies to itself (glibc reads them from these
+# variables at start-up), so that the table shows how much of the ratio is the allocator and how much the step
+D3RLPY_TUNED = "d3rlpy CalQL, sb3_road's malloc settings"
+MALLOC_TUNED_ENV = {
+    "MALLOC_MMAP_THRESHOLD_": str(allocator.MMAP_THRESHOLD),
+    "MALLOC_TRIM_THRESHOLD_": str(allocator.TRIM_THRESHOLD),
+    "MALLOC_TOP_PAD_": str(allocator.TOP_PAD),
+}
 
 
 # ---------------------------------------------------------------------------------------------- environment
@@ -70,13 +81,17 @@ def ensure_d3rlpy_venv() -> Path:
 class D3rlpyWorker:
     """A long-lived d3rlpy process (``d3rlpy_worker.py``) that trains on request and reports steps/s."""
 
-    def __init__(self, threads: int):
+    def __init__(self, threads: int, malloc_tuned: bool = False):
+        env = dict(os.environ)
+        if malloc_tuned:
+            env.update(MALLOC_TUNED_ENV)
         self.process = subprocess.Popen(
             [str(ensure_d3rlpy_venv()), str(HERE / "d3rlpy_worker.py"), "--threads", str(threads)],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             stderr=subprocess.DEVNULL,
             text=True,
+            env=env,
         )
         self.info = self._read()
 
@@ -303,7 +318,7 @@ def online_overhead(env_steps: int = 2000) -> dict[str, float]:
 def run_steps(args, threads: int) -> dict:
     th.set_num_threads(threads)
     dataset = synthetic_dataset(100_000)
-    worker = None if args.skip_d3rlpy else D3rlpyWorker(threads)
+    workers = {} if args.skip_d3rlpy else {"d3rlpy CalQL": D3rlpyWorker(threads), D3RLPY_TUNED: D3rlpyWorker(threads, True)}
     # (algo, precision, fused): fused=False is the plain autograd critic, the code before issue 6's fast path
     variants = [(algo, precision, True) for algo in ("CalQL", "CQL") for precision in ("fp32", "bf16")]
     variants += [("CalQL", precision, False) for precision in ("fp32", "bf16")]
@@ -322,8 +337,8 @@ def run_steps(args, threads: int) -> dict:
     loads = [load_average()]
     for round_index in range(args.rounds):
         for name, qf in CONFIGS.items():
-            if worker is not None:
-                samples.setdefault(f"d3rlpy CalQL {name}", []).append(worker.steps_per_s(qf, args.d3rlpy_steps[name]))
+            for label, worker in workers.items():
+                samples.setdefault(f"{label} {name}", []).append(worker.steps_per_s(qf, args.d3rlpy_steps[name]))
             for algo, precision, fused in variants:
                 suffix = {True: "", False: " plain-autograd", "parallel": " critics-on-2-threads"}[fused]
                 key = f"sb3_road {algo} {precision}{suffix} {name}"
@@ -333,7 +348,7 @@ def run_steps(args, threads: int) -> dict:
                 th.set_num_threads(threads)
         loads.append(load_average())
         print(f"  round {round_index + 1}/{args.rounds} done, load {loads[-1]}", flush=True)
-    if worker is not None:
+    for worker in workers.values():
         worker.close()
     return {
         "threads": threads,

@@ -143,7 +143,8 @@ def test_auto_precision_follows_the_hardware():
 
 
 @needs_fused
-def test_critics_on_two_threads_compute_the_same(point_env, point_dataset):
+@pytest.mark.parametrize("bf16", [True, False])
+def test_critics_on_two_threads_compute_the_same(point_env, point_dataset, bf16):
     critic = _model(CQL, point_env, point_dataset, net_arch=(32, 32)).critic
     obs, actions = _inputs()
     threads = th.get_num_threads()
@@ -152,7 +153,7 @@ def test_critics_on_two_threads_compute_the_same(point_env, point_dataset):
         results = []
         for parallel in (False, True):
             critic.parallel_members = parallel
-            results.append(_q_and_grads(critic, obs, actions, fused=True, bf16=True))
+            results.append(_q_and_grads(critic, obs, actions, fused=True, bf16=bf16))
     finally:
         th.set_num_threads(threads)
     (q_serial, grads_serial), (q_parallel, grads_parallel) = results

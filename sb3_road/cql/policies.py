@@ -97,7 +97,14 @@ def _map_members(function: Callable[[int], Any], n_members: int, parallel: bool)
         return [function(member) for member in range(n_members)]
     if _MEMBER_POOL is None:
         _MEMBER_POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="sb3_road-critic")
-    return list(_MEMBER_POOL.map(function, range(n_members)))
+    # grad mode is thread-local: the pool's threads run with the caller's (off inside an autograd Function)
+    grad_enabled = th.is_grad_enabled()
+
+    def run(member: int) -> Any:
+        with th.set_grad_enabled(grad_enabled):
+            return function(member)
+
+    return list(_MEMBER_POOL.map(run, range(n_members)))
 
 
 def _relu_backward_(grad: th.Tensor, output: th.Tensor) -> th.Tensor:
@@ -443,6 +450,15 @@ class EnsembleCritic(BaseModel):
         return self.q_values(obs, actions)[0].unsqueeze(-1)
 
 
+def fused_adam_available() -> bool:
+    """Whether this PyTorch has a fused Adam for CPU parameters (PyTorch 2.4 and newer)."""
+    try:
+        th.optim.Adam([nn.Parameter(th.zeros(1))], fused=True)
+    except (TypeError, RuntimeError, ValueError):
+        return False
+    return True
+
+
 class CQLPolicy(SACPolicy):
     """
     Policy of CQL and Cal-QL: SAC's policy with :class:`CQLActor` and :class:`EnsembleCritic`.
@@ -458,7 +474,8 @@ class CQLPolicy(SACPolicy):
     :param features_extractor_kwargs: its keyword arguments
     :param normalize_images: whether to divide images by 255
     :param optimizer_class: optimizer class
-    :param optimizer_kwargs: optimizer keyword arguments
+    :param optimizer_kwargs: optimizer keyword arguments; None with Adam: ``dict(fused=True)`` where PyTorch has a
+        fused Adam (one kernel per parameter instead of several; about 3x faster on CPU for the critics)
     :param n_critics: number of critics
     :param share_features_extractor: share the features extractor between actor and critic
     :param orthogonal_init: orthogonal initialisation of actor and critics
@@ -492,6 +509,8 @@ class CQLPolicy(SACPolicy):
             raise ValueError("CQL and Cal-QL do not support use_sde=True; leave it False.")
         if net_arch is None:
             net_arch = dict(pi=[256, 256], qf=[256, 256, 256, 256])
+        if optimizer_kwargs is None and optimizer_class is th.optim.Adam and fused_adam_available():
+            optimizer_kwargs = dict(fused=True)
         self.orthogonal_init = orthogonal_init
         self.log_std_bounds = tuple(log_std_bounds)
         super().__init__(
