@@ -10,8 +10,9 @@ project's; d3rlpy never enters sb3_road's own environment. Then, interleaved in 
 load hits every implementation alike, it measures:
 
 - d3rlpy ``CalQL.fit`` steps/s (as it runs by default, and again with the glibc malloc settings that sb3_road
-  applies to its own process, see ``sb3_road/common/allocator.py``) and sb3_road ``CalQL`` / ``CQL`` ``pretrain`` steps/s, fp32 and bf16, for
-  Q 256x2 and Q 256x4 (policy 256x2, batch 256, 10 actions, Lagrange on, Adroit-door sizes obs 39, act 28);
+  applies to its own process, see ``sb3_road/common/allocator.py``) and sb3_road ``CalQL`` / ``CQL``
+  ``pretrain`` steps/s, fp32 and bf16, for Q 256x2 and Q 256x4 (policy 256x2, batch 256, 10 actions, Lagrange on,
+  Adroit-door sizes obs 39, act 28);
 - the machine's fp32 and bf16 matmul rate (GFLOP/s) and the share of it each step reaches (FLOPs counted by
   ``torch.utils.flop_counter`` on one step);
 - ``MixedReplayBuffer.sample(256)`` against SB3's ``ReplayBuffer.sample(256)`` on 1M transitions;
