@@ -135,10 +135,15 @@ def make_model(algo: str, qf: list[int], precision: str, dataset, seed: int = 0,
     )
 
 
-def time_pretrain(model, steps: int) -> float:
+def time_pretrain(model, steps: int, faults: list[float] | None = None) -> float:
+    """Steps/s of ``model.pretrain(steps)``; appends the minor page faults per step to ``faults`` if given."""
+    faults_before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     start = time.perf_counter()
     model.pretrain(steps, log_interval=10**9)
-    return steps / (time.perf_counter() - start)
+    elapsed = time.perf_counter() - start
+    if faults is not None:
+        faults.append((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults_before) / steps)
+    return steps / elapsed
 
 
 def count_step_flops(qf: list[int], dataset) -> float:
@@ -335,6 +340,7 @@ def run_steps(args, threads: int) -> dict:
             model.pretrain(3)
             models[(name, algo, precision, fused)] = model
     samples: dict[str, list[float]] = {}
+    faults: dict[str, list[float]] = {}  # minor page faults per step (see sb3_road/common/allocator.py)
     loads = [load_average()]
     for round_index in range(args.rounds):
         for name, qf in CONFIGS.items():
@@ -345,7 +351,8 @@ def run_steps(args, threads: int) -> dict:
                 key = f"sb3_road {algo} {precision}{suffix} {name}"
                 if fused == "parallel":
                     th.set_num_threads(1)
-                samples.setdefault(key, []).append(time_pretrain(models[(name, algo, precision, fused)], args.steps[name]))
+                model = models[(name, algo, precision, fused)]
+                samples.setdefault(key, []).append(time_pretrain(model, args.steps[name], faults.setdefault(key, [])))
                 th.set_num_threads(threads)
         loads.append(load_average())
         print(f"  round {round_index + 1}/{args.rounds} done, load {loads[-1]}", flush=True)
@@ -355,6 +362,7 @@ def run_steps(args, threads: int) -> dict:
         "threads": threads,
         "samples": samples,
         "median": {k: statistics.median(v) for k, v in samples.items()},
+        "page_faults_per_step_median": {k: statistics.median(v) for k, v in faults.items()},
         "load": loads,
     }
 
