@@ -97,10 +97,13 @@ def _map_members(function: Callable[[int], Any], n_members: int, parallel: bool)
         return [function(member) for member in range(n_members)]
     if _MEMBER_POOL is None:
         _MEMBER_POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="sb3_road-critic")
-    # grad mode is thread-local: the pool's threads run with the caller's (off inside an autograd Function)
+    # grad mode is thread-local: the pool's threads run with the caller's (off inside an autograd Function). The
+    # OpenMP thread count is per thread too, and a pool thread does not reliably follow the caller's (measured: one
+    # of two kept 2 after torch.set_num_threads(1)): each task sets one thread, the caller's count in this mode
     grad_enabled = th.is_grad_enabled()
 
     def run(member: int) -> Any:
+        th.set_num_threads(1)
         with th.set_grad_enabled(grad_enabled):
             return function(member)
 
