@@ -160,3 +160,21 @@ def test_critics_on_two_threads_compute_the_same(point_env, point_dataset, bf16)
     assert th.equal(q_serial, q_parallel)
     for serial, parallel in zip(grads_serial, grads_parallel, strict=True):
         assert th.equal(serial, parallel)
+
+
+def test_default_adam_is_fused_where_available_and_user_kwargs_win(point_env, point_dataset):
+    from sb3_road.cql.policies import fused_adam_available
+
+    model = _model(CQL, point_env, point_dataset)
+    assert model.critic.optimizer.defaults["fused"] is (True if fused_adam_available() else None)
+    assert model.actor.optimizer.defaults["fused"] is (True if fused_adam_available() else None)
+    model.learn(8)  # the fused optimizer steps without error
+    custom = CQL(
+        "MlpPolicy",
+        point_env,
+        replay_buffer_kwargs=dict(dataset=point_dataset),
+        policy_kwargs=dict(net_arch=[32, 32], optimizer_kwargs=dict(eps=1e-5)),
+        device="cpu",
+    )
+    assert not custom.critic.optimizer.defaults["fused"]
+    assert custom.critic.optimizer.defaults["eps"] == 1e-5
