@@ -224,22 +224,35 @@ def buffer_sampling(n: int = 1_000_000, batch: int = 256, calls: int = 2000) -> 
         getattr(mixed, name)[: n // 2, 0] = getattr(sb3, name)[: n // 2, 0]
     mixed.pos = n // 2
 
-    def per_call(sample) -> float:
-        for _ in range(50):
-            sample()
-        rounds = []
-        for _ in range(5):
-            start = time.perf_counter()
-            for _ in range(calls // 5):
-                sample()
-            rounds.append((time.perf_counter() - start) / (calls // 5) * 1e6)
-        return statistics.median(rounds)
+    def sample_sb3(k: int) -> None:
+        for _ in range(k):
+            sb3.sample(batch)
 
-    result = {"sb3_replay_buffer_us": per_call(lambda: sb3.sample(batch))}
-    with mixed.offline_only():
-        result["mixed_offline_only_us"] = per_call(lambda: mixed.sample(batch))
-    result["mixed_half_offline_us"] = per_call(lambda: mixed.sample(batch))
-    return result
+    def sample_offline_only(k: int) -> None:
+        with mixed.offline_only():
+            for _ in range(k):
+                mixed.sample(batch)
+
+    def sample_mixed(k: int) -> None:
+        for _ in range(k):
+            mixed.sample(batch)
+
+    samplers = {
+        "sb3_replay_buffer_us": sample_sb3,
+        "mixed_offline_only_us": sample_offline_only,
+        "mixed_half_offline_us": sample_mixed,
+    }
+    for sample in samplers.values():  # warm-up
+        sample(50)
+    # the three take turns in every round, so that a change of the machine's speed falls on all of them alike
+    per_round = calls // 10
+    rounds: dict[str, list[float]] = {name: [] for name in samplers}
+    for _ in range(10):
+        for name, sample in samplers.items():
+            start = time.perf_counter()
+            sample(per_round)
+            rounds[name].append((time.perf_counter() - start) / per_round * 1e6)
+    return {name: statistics.median(values) for name, values in rounds.items()}
 
 
 MEMORY_CHILD = """

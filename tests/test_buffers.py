@@ -224,3 +224,16 @@ def test_multi_dimensional_box_observations():
     buffer.add(np.ones((1, 2, 3)), np.ones((1, 2, 3)), np.zeros((1, 2)), np.zeros(1), np.zeros(1), [{}])
     batch = buffer.sample(8)
     assert batch.observations.shape == (8, 2, 3) and (batch.observations[4:] == 1.0).all()
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.uint8])
+def test_take_rows_equals_fancy_indexing_for_every_source_dtype(dtype):
+    from sb3_road.common.buffers import _take_rows
+
+    rng = np.random.default_rng(0)
+    source = (rng.uniform(0, 255, (50, 3, 2))).astype(dtype)
+    indices = rng.integers(0, 50, 17)
+    out = np.full((20, 3, 2), -1.0, dtype=np.float32)
+    _take_rows(source, indices, out[3:])
+    np.testing.assert_array_equal(out[3:], source[indices].astype(np.float32))
+    assert (out[:3] == -1.0).all()

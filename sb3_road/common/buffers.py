@@ -37,6 +37,18 @@ class MixedReplayBufferSamples(NamedTuple):
     is_offline: th.Tensor | None = None
 
 
+def _take_rows(source: np.ndarray, indices: np.ndarray, out: np.ndarray) -> None:
+    """
+    ``out[:] = source[indices]`` without a temporary. The indices come from ``sample()``, always in range: mode="clip"
+    lets ``np.take`` write into ``out`` directly (its default mode="raise" goes through a buffer). Sources of another
+    dtype than ``out`` (e.g. uint8 images) are converted by a plain assignment.
+    """
+    if source.dtype == out.dtype:
+        np.take(source, indices, axis=0, out=out, mode="clip")
+    else:
+        out[...] = source[indices]
+
+
 class MixedReplayBuffer(ReplayBuffer):
     """
     A replay buffer that serves batches mixing an offline dataset with online experience.
@@ -318,9 +330,9 @@ class MixedReplayBuffer(ReplayBuffer):
         n_offline = 0
         if offline_inds is not None:
             n_offline = len(offline_inds)
-            np.take(self._offline[name], offline_inds, axis=0, out=out[:n_offline])
+            _take_rows(self._offline[name], offline_inds, out[:n_offline])
         if online_flat is not None and n_offline < size:
-            out[n_offline:] = online[online_flat]
+            _take_rows(online, online_flat, out[n_offline:])
         return out
 
     def _tensor(self, array: np.ndarray) -> th.Tensor:
