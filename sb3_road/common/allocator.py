@@ -42,25 +42,22 @@ def _glibc() -> ctypes.CDLL | None:
         return None
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        version = libc.gnu_get_libc_version  # only glibc has it
-    except (OSError, AttributeError):
+    except OSError:
         return None
-    version.restype = ctypes.c_char_p
-    return libc
+    return libc if hasattr(libc, "gnu_get_libc_version") else None  # only glibc has it
 
 
-def keep_freed_memory(force: bool = False) -> bool:
+def keep_freed_memory() -> bool:
     """
     Tell glibc's allocator to keep freed memory for reuse instead of returning it to the kernel (see the module's
     docstring). Idempotent; the first call decides.
 
-    :param force: apply even when ``SB3_ROAD_MALLOC_TUNING=0`` is set
     :return: whether the setting is in effect (False outside glibc, when opted out, or if ``mallopt`` refused)
     """
     global _applied
-    if _applied is not None and not (force and not _applied):
+    if _applied is not None:
         return _applied
-    if not force and os.environ.get(ENV_VARIABLE, "1").strip() == "0":
+    if os.environ.get(ENV_VARIABLE, "1").strip() == "0":
         _applied = False
         return False
     libc = _glibc()
