@@ -5,8 +5,8 @@ device time a session may get. Never part of CI.
 Usage: ``python benchmarks/gpu_step.py [--device cuda] [--steps 300] [--repeats 3]``
 
 Measures, for Q 256x2 and 256x4, fp32 (with TF32 matmuls allowed, as ``torch.set_float32_matmul_precision("high")``
-does) and bf16 autocast, the median steps/s of ``pretrain`` (offline data already on the device). Prints one
-JSON line per measurement and writes ``$OUT/gpu_step.json`` when ``$OUT`` is set.
+does) and bf16 autocast, the median steps/s of ``pretrain`` (the buffer keeps the offline data on the device and
+samples it there). Prints one JSON line per measurement and writes ``$OUT/gpu_step.json`` when ``$OUT`` is set.
 """
 
 import argparse

@@ -237,3 +237,52 @@ def test_take_rows_equals_fancy_indexing_for_every_source_dtype(dtype):
     _take_rows(source, indices, out[3:])
     np.testing.assert_array_equal(out[3:], source[indices].astype(np.float32))
     assert (out[:3] == -1.0).all()
+
+
+def _indexed_dataset(n=200):
+    """Transition i: obs (i, -i), action (i, -i) / n, reward i, next obs (i + 0.5, -i), terminal every 50th."""
+    i = np.arange(n, dtype=np.float32)
+    obs = np.stack([i, -i], axis=1)
+    return OfflineDataset.from_arrays(
+        observations=obs,
+        actions=obs / n,
+        rewards=i,
+        terminals=(np.arange(n) % 50) == 49,
+        timeouts=np.zeros(n, bool),
+        next_observations=obs + np.array([0.5, 0.0], np.float32),
+    )
+
+
+@pytest.mark.parametrize("fraction", [1.0, 0.5, 0.0])
+def test_accelerator_gather_path_serves_whole_transitions(fraction):
+    # the path an accelerator takes (offline copy on the device, drawn and gathered there), forced on CPU tensors
+    buffer = _buffer(_indexed_dataset(), offline_fraction=fraction, reward_scale=2.0, reward_bias=1.0)
+    assert buffer._offline_on_device is None  # a CPU buffer gathers on the host
+    buffer._offline_on_device = buffer._offline_tensors(th.device("cpu"))
+    _fill(buffer, 30, reward=-7.0, done_every=10)
+    buffer.timeouts[19, 0] = 1.0  # one online time limit: not a termination
+    host = _buffer(_indexed_dataset(), offline_fraction=fraction)
+    _fill(host, 30)
+    reference = host.sample(64)
+    batch = buffer.sample(64)
+    for field in ("observations", "actions", "next_observations", "dones", "rewards", "mc_returns", "is_offline"):
+        assert getattr(batch, field).shape == getattr(reference, field).shape, field
+        assert getattr(batch, field).dtype == getattr(reference, field).dtype, field
+    n_offline = round(fraction * 64)
+    assert batch.is_offline[:n_offline].all() and not batch.is_offline[n_offline:].any()
+    offline = slice(0, n_offline)
+    index = batch.observations[offline, 0]
+    assert th.equal(batch.observations[offline, 1], -index)
+    assert th.allclose(batch.actions[offline], batch.observations[offline] / 200)
+    assert th.equal(batch.next_observations[offline, 0], index + 0.5)
+    assert th.equal(batch.rewards[offline, 0], index * 2.0 + 1.0)
+    assert th.equal(batch.dones[offline, 0], ((index % 50) == 49).float())
+    assert th.isfinite(batch.mc_returns[offline]).all()
+    online = slice(n_offline, 64)
+    assert (batch.observations[online] == 100.0).all() and (batch.next_observations[online] == 101.0).all()
+    assert (batch.rewards[online] == -7.0 * 2.0 + 1.0).all()
+    assert th.isfinite(batch.mc_returns[online]).all()  # the 30 steps are three finished episodes
+    if fraction == 0.0:
+        # the dones at steps 9, 19 and 29; step 19 was a time limit: 2 in 30 online rows end the bootstrap
+        rate = th.stack([buffer.sample(64).dones.mean() for _ in range(50)]).mean().item()
+        assert abs(rate - 2 / 30) < 0.02

@@ -61,7 +61,8 @@ class MixedReplayBuffer(ReplayBuffer):
     the offline data is never evicted.
 
     The offline part is read once and held in memory as the dataset's own arrays (no copy); the online part is
-    SB3's ring buffer. A batch is gathered from both straight into one array per field. Observations and rewards are stored
+    SB3's ring buffer. A batch is gathered from both straight into one array per field. On an accelerator, the
+    offline arrays are also copied to the device once, and offline rows are drawn and gathered there. Observations and rewards are stored
     raw and normalised at sample time when a ``VecNormalize`` is given, as SB3 does. Offline actions
     are rescaled to [-1, 1] like the actions SB3 stores. Rewards of both parts are transformed
     identically at sample time: ``reward_scale * r + reward_bias``.
@@ -156,6 +157,7 @@ class MixedReplayBuffer(ReplayBuffer):
             self.dataset: OfflineDataset | MissingDataset = dataset
             self.failure_reward = None
             self._offline = {}
+            self._offline_on_device: dict[str, th.Tensor] | None = None
             return
         self.set_dataset(OfflineDataset.load(dataset))
 
@@ -188,8 +190,14 @@ class MixedReplayBuffer(ReplayBuffer):
             "rewards": dataset.rewards[:, None],
             "mc_returns": mc_returns[:, None],
         }
-        # the dataset's own arrays (no copy, except rescaled actions): the offline data is held once
+        # the dataset's own arrays (no copy, except rescaled actions): the offline data is held once on the host
         self._offline: dict[str, np.ndarray] = {key: np.ascontiguousarray(value) for key, value in tensors.items()}
+        # and once more on an accelerator, where batches are then drawn (see _gather_on_device)
+        self._offline_on_device = None if self.device.type == "cpu" else self._offline_tensors(self.device)
+
+    def _offline_tensors(self, device: th.device) -> dict[str, th.Tensor]:
+        """The offline arrays as tensors on ``device``."""
+        return {key: th.as_tensor(value, device=device) for key, value in self._offline.items()}
 
     @property
     def offline_size(self) -> int:
@@ -287,53 +295,76 @@ class MixedReplayBuffer(ReplayBuffer):
                 "The buffer has no offline data (its dataset was not saved with the model) but the batch needs "
                 f"{n_offline} offline rows: call model.replay_buffer.set_dataset(dataset) or set offline_fraction=0."
             )
-        # each field is gathered straight into one array: offline rows [:n_offline], online rows after them
-        offline_inds = np.random.randint(0, self.offline_size, size=n_offline) if n_offline > 0 else None
         flat = None if online_rows is None else online_rows * self.n_envs + online_envs
-        obs_shape = self.obs_shape
-        observations = self._gather("observations", self.observations.reshape(-1, *obs_shape), offline_inds, flat, batch_size)
-        next_observations = self._gather(
-            "next_observations", self.next_observations.reshape(-1, *obs_shape), offline_inds, flat, batch_size
-        )
-        actions = self._gather("actions", self.actions.reshape(-1, self.action_dim), offline_inds, flat, batch_size)
-        rewards = self._gather("rewards", self.rewards.reshape(-1, 1), offline_inds, flat, batch_size)
-        mc_returns = self._gather("mc_returns", self.mc_returns.reshape(-1, 1), offline_inds, flat, batch_size)
-        dones = self._gather("dones", self.dones.reshape(-1, 1), offline_inds, flat, batch_size)
-        if flat is not None:
-            # only terminations end the bootstrap, not time limits (as SB3's handle_timeout_termination)
-            dones[n_offline:] *= 1.0 - self.timeouts.reshape(-1, 1)[flat]
-        if env is not None:
-            observations = self._normalize_obs(observations, env).astype(np.float32, copy=False)
-            next_observations = self._normalize_obs(next_observations, env).astype(np.float32, copy=False)
-            rewards = self._normalize_reward(rewards, env).astype(np.float32, copy=False)
-        rewards = rewards * np.float32(self.reward_scale) + np.float32(self.reward_bias)
-        is_offline = np.zeros((batch_size, 1), dtype=bool)
-        is_offline[:n_offline] = True
-        tensors = (observations, actions, next_observations, dones, rewards)
-        observations, actions, next_observations, dones, rewards = (self._tensor(array) for array in tensors)
+        # each field is gathered straight into one array: offline rows [:n_offline], online rows after them
+        if self._offline_on_device is not None and env is None:
+            fields = self._gather_on_device(batch_size, n_offline, flat)
+        else:
+            offline_inds = np.random.randint(0, self.offline_size, size=n_offline) if n_offline > 0 else None
+            arrays = {name: self._gather(name, offline_inds, flat, batch_size) for name in self._offline}
+            if env is not None:
+                for name in ("observations", "next_observations"):
+                    arrays[name] = self._normalize_obs(arrays[name], env).astype(np.float32, copy=False)
+                arrays["rewards"] = self._normalize_reward(arrays["rewards"], env).astype(np.float32, copy=False)
+            # on the host, numpy's small operations cost less than torch's
+            arrays["rewards"] = arrays["rewards"] * np.float32(self.reward_scale) + np.float32(self.reward_bias)
+            is_offline = np.zeros((batch_size, 1), dtype=bool)
+            is_offline[:n_offline] = True
+            arrays["is_offline"] = is_offline
+            fields = {name: self._tensor(array) for name, array in arrays.items()}
         return MixedReplayBufferSamples(
-            observations,
-            actions,
-            next_observations,
-            dones,
-            rewards,
+            fields["observations"],
+            fields["actions"],
+            fields["next_observations"],
+            fields["dones"],
+            fields["rewards"],
             None,
-            self._tensor(mc_returns),
-            self._tensor(is_offline),
+            fields["mc_returns"],
+            fields["is_offline"],
         )
 
-    def _gather(
-        self, name: str, online: np.ndarray, offline_inds: np.ndarray | None, online_flat: np.ndarray | None, size: int
-    ) -> np.ndarray:
-        """One field of a batch: the offline rows, then the online rows, in one float32 array."""
-        out = np.empty((size, *online.shape[1:]), dtype=np.float32)
+    def _online_rows(self, name: str, online_flat: np.ndarray, out: np.ndarray) -> None:
+        """The online rows of one field into ``out``; ``dones`` ends the bootstrap on terminations only, not time limits
+        (as SB3's ``handle_timeout_termination``)."""
+        # SB3's (buffer_size, n_envs, ...) arrays as rows shaped like the offline field's
+        _take_rows(getattr(self, name).reshape(-1, *self._offline[name].shape[1:]), online_flat, out)
+        if name == "dones":
+            out *= 1.0 - self.timeouts.reshape(-1, 1)[online_flat]
+
+    def _gather(self, name: str, offline_inds: np.ndarray | None, online_flat: np.ndarray | None, size: int) -> np.ndarray:
+        """One field of a batch on the host: the offline rows, then the online rows, in one float32 array."""
+        offline = self._offline[name]
+        out = np.empty((size, *offline.shape[1:]), dtype=np.float32)
         n_offline = 0
         if offline_inds is not None:
             n_offline = len(offline_inds)
-            _take_rows(self._offline[name], offline_inds, out[:n_offline])
+            _take_rows(offline, offline_inds, out[:n_offline])
         if online_flat is not None and n_offline < size:
-            _take_rows(online, online_flat, out[n_offline:])
+            self._online_rows(name, online_flat, out[n_offline:])
         return out
+
+    def _gather_on_device(self, size: int, n_offline: int, online_flat: np.ndarray | None) -> dict[str, th.Tensor]:
+        """
+        Every field of a batch on an accelerator: the offline rows are drawn and gathered where the dataset's copy
+        lives (no host-device copy while pre-training), the online rows (at most ``size - n_offline``) are gathered on
+        the host and copied.
+        """
+        assert self._offline_on_device is not None
+        offline_inds = th.randint(0, self.offline_size, (n_offline,), device=self.device) if n_offline > 0 else None
+        fields = {}
+        for name, offline in self._offline_on_device.items():
+            out = th.empty((size, *offline.shape[1:]), dtype=th.float32, device=self.device)
+            if offline_inds is not None:
+                th.index_select(offline, 0, offline_inds, out=out[:n_offline])
+            if online_flat is not None and n_offline < size:
+                rows = np.empty((size - n_offline, *offline.shape[1:]), dtype=np.float32)
+                self._online_rows(name, online_flat, rows)
+                out[n_offline:].copy_(th.from_numpy(rows))
+            fields[name] = out
+        fields["rewards"] = fields["rewards"] * self.reward_scale + self.reward_bias
+        fields["is_offline"] = th.zeros((size, 1), dtype=th.bool, device=self.device)
+        fields["is_offline"][:n_offline] = True
+        return fields
 
     def _tensor(self, array: np.ndarray) -> th.Tensor:
         # the batch arrays are fresh: share them with torch instead of copying (SB3's to_torch copies)
@@ -345,6 +376,7 @@ class MixedReplayBuffer(ReplayBuffer):
         state = self.__dict__.copy()
         # the dataset pickles as a reference to its source; the tensors are rebuilt from it
         state.pop("_offline", None)
+        state.pop("_offline_on_device", None)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
