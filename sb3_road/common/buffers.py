@@ -62,9 +62,9 @@ class MixedReplayBuffer(ReplayBuffer):
 
     The offline part is read once and held in memory as the dataset's own arrays (no copy); the online part is
     SB3's ring buffer. A batch is gathered from both straight into one array per field. On an accelerator, the
-    offline arrays are also copied to the device once, and offline rows are drawn and gathered there. Observations and rewards are stored
-    raw and normalised at sample time when a ``VecNormalize`` is given, as SB3 does. Offline actions
-    are rescaled to [-1, 1] like the actions SB3 stores. Rewards of both parts are transformed
+    offline arrays are also copied to the device once, and offline rows are drawn and gathered there.
+    Observations and rewards are stored raw and normalised at sample time when a ``VecNormalize`` is given, as
+    SB3 does. Offline actions are rescaled to [-1, 1] like the actions SB3 stores. Rewards of both parts are transformed
     identically at sample time: ``reward_scale * r + reward_bias``.
 
     Monte-Carlo returns-to-go (for Cal-QL) are computed for the offline data once, and for each
