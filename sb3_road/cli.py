@@ -75,6 +75,12 @@ def _add_train_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", default=None, metavar="DIR", help="run folder (default runs/<env>-<algo>-<mixing>-s<seed>)")
     parser.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR")
     parser.add_argument(
+        "--pretrained",
+        default=None,
+        metavar="DIR|ZIP",
+        help="fine-tune from the model of a pre-training run (a run folder made with --online-steps 0, or its model.zip)",
+    )
+    parser.add_argument(
         "-p", "--param", action="append", default=[], metavar="key=value", help="set any config key (repeatable)"
     )
     _add_common_run_arguments(parser)
@@ -85,7 +91,8 @@ def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
     from sb3_road.config import parse_overrides
 
     overrides = parse_overrides(args.param)
-    for key in ("algo", "dataset", "mixing", "offline_steps", "online_steps", "seed", "eval_every", "eval_episodes", "device"):
+    keys = ("algo", "dataset", "mixing", "offline_steps", "online_steps", "seed", "eval_every", "eval_episodes", "device")
+    for key in (*keys, "pretrained"):
         value = getattr(args, key)
         if value is not None:
             overrides[key] = value
@@ -119,7 +126,15 @@ def _run_train(args: argparse.Namespace) -> int:
     else:
         if args.config is None and args.env is None:
             raise BadInput("Give a CONFIG.yml or --env ID (and --dataset ID|PATH); see `sb3-road train --help`.")
-        resolved = resolve_config(args.config, overrides, args.env)  # fails early, before any folder is made
+        # fails early, before any folder is made
+        resolved = resolve_config(args.config, overrides, args.env, use_domain_defaults=True)
+        if resolved["defaults_from"] is not None:
+            print(
+                f"No CONFIG.yml: using the settings of {resolved['defaults_from']} for {resolved['env']} "
+                f"({resolved['offline_steps']} offline steps, {resolved['online_steps']} online steps; options and "
+                "-p key=value replace them).",
+                file=sys.stderr,
+            )
         out = args.out or default_out(resolved)
         result = train_run(resolved, out=out, progress_bar=not args.no_progress)
     print(format_summary(result))

@@ -47,9 +47,11 @@ RUN_DEFAULTS: dict[str, Any] = {
     "eval_every": 5_000,  # environment steps between two evaluations (0: only at the end of each phase)
     "eval_episodes": 10,
     "checkpoint_every": 0,  # environment steps between two checkpoints in checkpoints/ (0: none)
+    "pretrained": None,  # a pre-training run folder (or its model.zip) to fine-tune from, see training.load_pretrained
     "env_kwargs": {},
     "policy": "MlpPolicy",
     "label": None,  # the method's name in plots (default: the mixing spec)
+    "defaults_from": None,  # the per-domain file whose entry filled in the settings (no config file given)
 }
 
 #: Keys of rl-zoo3's format that are translated into run keys (rl-zoo3 name -> ours).
@@ -330,10 +332,50 @@ def _read_zoo_callbacks(config: dict[str, Any]) -> None:
             config[key] = value
 
 
+#: The per-domain configuration files of CQL and Cal-QL (rl-zoo3 layout, in ``zoo_configs/``).
+DOMAIN_CONFIG_FILES = {"calql": "calql.yml", "cql": "cql.yml"}
+
+
+def zoo_configs_dir() -> str | None:
+    """
+    :return: the folder of the project's configuration files: ``zoo_configs/`` beside the package in a source
+        checkout, else the copy that ``pip install`` puts in ``<prefix>/share/sb3_road/zoo_configs``; None if neither
+    """
+    import sys
+
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    for folder in (os.path.join(here, "zoo_configs"), os.path.join(sys.prefix, "share", "sb3_road", "zoo_configs")):
+        if os.path.isdir(folder):
+            return folder
+    return None
+
+
+def domain_defaults(env_id: str | None, algo: str | None) -> tuple[dict[str, Any], str] | None:
+    """
+    The per-domain settings of ``zoo_configs/calql.yml`` (or ``cql.yml``) for an environment, which ``sb3-road train``
+    uses when no config file is given (as rl-zoo3 takes its hyper-parameters from its own files).
+
+    :param env_id: the environment id
+    :param algo: the algorithm name (``calql`` or ``cql``; others have no per-domain file)
+    :return: ``(flat config, file path)``, or None when there is no entry for ``env_id``
+    """
+    name = DOMAIN_CONFIG_FILES.get(str(algo or RUN_DEFAULTS["algo"]).lower())
+    folder = zoo_configs_dir()
+    if env_id is None or name is None or folder is None or not os.path.isfile(os.path.join(folder, name)):
+        return None
+    path = os.path.join(folder, name)
+    with open(path) as file:
+        content = yaml.safe_load(file) or {}
+    if env_id not in content:
+        return None
+    return load_config_file(path, env_id), path
+
+
 def resolve_config(
     config: "dict[str, Any] | str | os.PathLike | None" = None,
     overrides: dict[str, Any] | None = None,
     env_id: str | None = None,
+    use_domain_defaults: bool = False,
 ) -> dict[str, Any]:
     """
     Merge a config (dict or YAML path) with overrides and normalize it.
@@ -341,10 +383,18 @@ def resolve_config(
     :param config: a dict, a YAML path or None
     :param overrides: keys that replace the config's (CLI options, ``-p``)
     :param env_id: environment id (picks the entry of an rl-zoo3 file, and sets ``env``)
+    :param use_domain_defaults: with ``config=None``, start from :func:`domain_defaults` of the environment when it
+        has an entry (``sb3-road train --env ID`` without a config file); the result's ``defaults_from`` names the file
     :return: the resolved configuration
     """
     if config is None:
         base: dict[str, Any] = {}
+        found = None
+        if use_domain_defaults:
+            found = domain_defaults(env_id or (overrides or {}).get("env"), (overrides or {}).get("algo"))
+        if found is not None:
+            base, path = found
+            base["defaults_from"] = os.path.relpath(path, os.path.dirname(os.path.dirname(path)))
     elif isinstance(config, dict):
         base = copy.deepcopy(config)
         if _is_zoo_layout(base):
@@ -359,6 +409,9 @@ def resolve_config(
         base["env"] = env_id
     if "callback" in base:
         _read_zoo_callbacks(base)  # so that --mixing replaces the file's spec instead of clashing with it
+    for zoo_key, key in ZOO_ALIASES.items():
+        if zoo_key in base and key in (overrides or {}):
+            base.pop(zoo_key)  # --online-steps replaces the file's n_timesteps
     base.update(overrides or {})
     return normalize_config(base)
 

@@ -18,6 +18,7 @@ holds a half-written run: a failed or interrupted run leaves ``--out`` as it was
 """
 
 import csv
+import inspect
 import math
 import os
 import shutil
@@ -33,6 +34,20 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Check
 from sb3_road.config import OFFLINE_ALGORITHMS, BuildInfo, build_model
 
 RUN_FILES = ("config.yml", "progress.csv", "model.zip")
+
+#: Keys on which a fine-tuning run must agree with the pre-training run it starts from (``pretrained``).
+PRETRAINED_MUST_MATCH = (
+    "algo",
+    "env",
+    "env_kwargs",
+    "dataset",
+    "policy",
+    "policy_kwargs",
+    "gamma",
+    "reward_scale",
+    "reward_bias",
+    "replay_buffer_kwargs",
+)
 
 
 @dataclass
@@ -201,7 +216,8 @@ class EvalAndProgressCallback(BaseCallback):
                 self._update_postfix()
         if self.eval_every > 0 and step % self.eval_every == 0 and step != self._last_eval_step:
             self.evaluate()
-        return True
+        # with train_freq=(1, "episode") SB3 would finish the episode past the budget: stop at it exactly
+        return step - self._start < self.total
 
     def _on_training_end(self) -> None:
         if self._last_eval_step != int(self.model.num_timesteps):
@@ -300,6 +316,81 @@ def check_resume_dir(path: str) -> None:
         raise ValueError(f"--resume {path} is not a run folder: it lacks {', '.join(missing)} (as `sb3-road train` writes).")
 
 
+# ---------------------------------------------------------------------------------------------- pre-trained models
+def _pretrained_source(path: str) -> tuple[str, dict[str, Any] | None]:
+    """:return: the model zip of ``path`` (a run folder or a zip) and the run's config.yml (None for a bare zip)"""
+    if os.path.isdir(path):
+        zip_path = os.path.join(path, "model.zip")
+        config_path = os.path.join(path, "config.yml")
+        if not os.path.isfile(zip_path):
+            raise ValueError(f"pretrained={path!r} is a folder without model.zip; give a finished pre-training run folder.")
+        saved = None
+        if os.path.isfile(config_path):
+            with open(config_path) as file:
+                saved = yaml.safe_load(file)
+        return zip_path, saved
+    if os.path.isfile(path) and path.endswith(".zip"):
+        return path, None
+    raise ValueError(f"pretrained={path!r}: no such run folder or model .zip.")
+
+
+def load_pretrained(model: Any, path: str, config: dict[str, Any]) -> int:
+    """
+    Start a fine-tuning run from a saved pre-training run, so that several fine-tuning runs (one per mixing
+    strategy, say) share one offline pre-training. Everything that pre-training learned is copied: the networks,
+    their optimizers' states, the entropy coefficient and the Lagrange multiplier (``log_alpha_prime``), and the
+    counters of gradient steps. The online state (replay buffer, environment steps) starts fresh.
+
+    :param model: the freshly built model of the fine-tuning run
+    :param path: the pre-training run folder (``sb3-road train ... --online-steps 0``) or its ``model.zip``
+    :param config: the fine-tuning run's resolved configuration; with a run folder, the keys of
+        :data:`PRETRAINED_MUST_MATCH` must equal the pre-training run's
+    :return: the number of offline gradient steps the pre-trained model has done
+    :raises ValueError: when the two runs do not fit together
+    """
+    from stable_baselines3.common.save_util import load_from_zip_file, recursive_setattr
+
+    zip_path, saved = _pretrained_source(path)
+    if saved is not None:
+        defaults = {
+            name: parameter.default
+            for name, parameter in inspect.signature(type(model).__init__).parameters.items()
+            if parameter.default is not inspect.Parameter.empty
+        }
+
+        def effective(values: dict[str, Any], key: str) -> Any:
+            return _plain_value(values.get(key, defaults.get(key)))
+
+        differ = [key for key in PRETRAINED_MUST_MATCH if effective(saved, key) != effective(config, key)]
+        if differ:
+            details = "; ".join(f"{key}: {saved.get(key)!r} there, {config.get(key)!r} here" for key in differ)
+            raise ValueError(f"pretrained={path!r} was trained with other settings ({details}); use the same values.")
+    data, params, variables = load_from_zip_file(zip_path, device=model.device)
+    if data is None or params is None:
+        raise ValueError(f"pretrained={path!r}: {zip_path} holds no model parameters.")
+    if int(data.get("num_timesteps", 0)) > 0:
+        raise ValueError(
+            f"pretrained={path!r} has already fine-tuned {data['num_timesteps']} online steps; give a pre-training run "
+            "(made with --online-steps 0)."
+        )
+    try:
+        model.set_parameters(params, exact_match=True, device=model.device)
+    except (RuntimeError, ValueError) as error:
+        raise ValueError(f"pretrained={path!r} does not fit this model (other networks or spaces?): {error}") from error
+    for name, value in (variables or {}).items():
+        recursive_setattr(model, f"{name}.data", value.data)
+    model._n_updates = int(data.get("_n_updates", 0))
+    model._n_offline_updates = int(data.get("_n_offline_updates", 0))
+    return model._n_offline_updates
+
+
+def _plain_value(value: Any) -> Any:
+    """Compare configs as YAML reads them back (tuples are lists, missing dicts are empty)."""
+    if value is None:
+        return None
+    return yaml.safe_load(yaml.safe_dump(value)) or None
+
+
 # ---------------------------------------------------------------------------------------------- the run
 def train_run(
     config: "dict[str, Any] | str | None" = None,
@@ -382,6 +473,13 @@ def _run_in(
         result.evaluations = _read_evaluations(os.path.join(staging, "progress.previous.csv"))
     evaluator = Evaluator(info, resolved["eval_episodes"], resolved["seed"])
     try:
+        if resolved["pretrained"] is not None and not resuming:
+            done = load_pretrained(model, resolved["pretrained"], resolved)
+            if done > resolved["offline_steps"]:
+                raise ValueError(
+                    f"pretrained={resolved['pretrained']!r} did {done} offline steps, more than offline_steps="
+                    f"{resolved['offline_steps']}; set offline_steps={done}."
+                )
         done_offline = int(getattr(model, "_n_offline_updates", 0))
         if resolved["algo"] in OFFLINE_ALGORITHMS and done_offline < resolved["offline_steps"]:
             model.pretrain(resolved["offline_steps"] - done_offline, progress_bar=progress_bar)

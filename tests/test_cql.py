@@ -14,6 +14,9 @@ TINY = dict(net_arch=[8])
 
 def _model(cls, env, dataset, **kwargs):
     kwargs.setdefault("policy_kwargs", TINY)
+    # these tests count steps one by one; the default episode loop has its own tests (test_fine_tuning_loop.py)
+    kwargs.setdefault("train_freq", 1)
+    kwargs.setdefault("gradient_steps", 1)
     return cls("MlpPolicy", env, replay_buffer_kwargs=dict(dataset=dataset), precision="fp32", seed=0, device="cpu", **kwargs)
 
 

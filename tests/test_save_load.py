@@ -97,6 +97,7 @@ def test_save_and_load_replay_buffer(tmp_path, point_env):
         policy_kwargs=dict(net_arch=[8]),
         batch_size=8,
         cql_n_actions=2,
+        train_freq=1,  # 12 steps exactly (the default episode loop collects whole episodes)
     )
     model.learn(12)
     model.save_replay_buffer(tmp_path / "buffer.pkl")

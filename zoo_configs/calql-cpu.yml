@@ -14,8 +14,9 @@ tiny: &tiny
   gamma: 0.99
   tau: 0.005
   learning_starts: 0
-  train_freq: 1
-  gradient_steps: 1
+  # the Cal-QL authors' online loop: collect one whole episode, then one gradient step per step collected
+  train_freq: [1, episode]
+  gradient_steps: -1
   actor_learning_rate: !!float 1e-4
   critic_learning_rate: !!float 3e-4
   cql_n_actions: 4

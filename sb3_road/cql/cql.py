@@ -45,7 +45,9 @@ class CQL(SAC):
     :param batch_size: minibatch size
     :param tau: soft update coefficient of the target critics
     :param gamma: discount factor
-    :param train_freq: update the model every ``train_freq`` steps
+    :param train_freq: update the model every ``train_freq`` steps, or ``(n, "episode")`` every n episodes. The
+        default ``(1, "episode")`` with ``gradient_steps=-1`` is the Cal-QL authors' online loop: collect one whole
+        episode, then take one gradient step per step collected (see docs/core.md)
     :param gradient_steps: gradient steps per rollout (-1: as many as environment steps)
     :param action_noise: action noise for exploration
     :param replay_buffer_class: replay buffer class; defaults to :class:`MixedReplayBuffer`
@@ -95,8 +97,8 @@ class CQL(SAC):
         batch_size: int = 256,
         tau: float = 0.005,
         gamma: float = 0.99,
-        train_freq: int | tuple[int, str] = 1,
-        gradient_steps: int = 1,
+        train_freq: int | tuple[int, str] = (1, "episode"),
+        gradient_steps: int = -1,
         action_noise: ActionNoise | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
