@@ -96,6 +96,8 @@ def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
         value = getattr(args, key)
         if value is not None:
             overrides[key] = value
+    if args.pretrained is not None:
+        overrides["pretrained"] = os.path.abspath(args.pretrained)  # the run folder records where it started from
     return overrides
 
 

@@ -412,6 +412,13 @@ def resolve_config(
     for zoo_key, key in ZOO_ALIASES.items():
         if zoo_key in base and key in (overrides or {}):
             base.pop(zoo_key)  # --online-steps replaces the file's n_timesteps
+    lifted = {"dataset", "offline_fraction"} & set(overrides or {})
+    if lifted and base.get("replay_buffer_kwargs"):
+        # --dataset (or offline_fraction) replaces the one of the file's replay_buffer_kwargs
+        buffer_kwargs = base["replay_buffer_kwargs"]
+        if isinstance(buffer_kwargs, str):
+            buffer_kwargs = _restricted_eval(buffer_kwargs, "replay_buffer_kwargs")
+        base["replay_buffer_kwargs"] = {k: v for k, v in dict(buffer_kwargs).items() if k not in lifted}
     base.update(overrides or {})
     return normalize_config(base)
 

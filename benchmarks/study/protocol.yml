@@ -1,0 +1,48 @@
+# The study of issue 10: does ROAD beat a tuned fixed mixing ratio without tuning? (paper sections 5.1-5.4, App. D.2)
+#
+# Every run is one `sb3-road train` call: the per-domain entry of zoo_configs/<backbone>.yml (the authors'
+# hyper-parameters: min-Q weight, reward scale and bias, Lagrange, max-target backup), the preset's `params` on top
+# (-p key=value), and the method as --mixing. Each (task, backbone, seed) is pre-trained once (--online-steps 0)
+# and every method fine-tunes from that saved model (--pretrained), so that the methods differ in the online phase
+# only. Run it with benchmarks/study/run_study.py; summarise with benchmarks/study/summarize.py.
+
+presets:
+  # sized for the project's 2-core machine (no GPU): small critics, fewer sampled actions and steps than the paper
+  cpu:
+    seeds: [0, 1, 2, 3, 4]
+    offline_steps: 10000
+    online_steps: 10000
+    eval_every: 1000
+    eval_episodes: 20
+    params:
+      policy_kwargs: "dict(net_arch=dict(pi=[256, 256], qf=[64, 64]), orthogonal_init=True)"
+      cql_n_actions: 4
+  # the paper's scale (Appendix A/C; networks and step counts of zoo_configs/*.yml), for a GPU or a cluster
+  paper:
+    seeds: [0, 1, 2, 3]
+    offline_steps: null  # null: the per-domain file's offline_steps / n_timesteps
+    online_steps: null
+    eval_every: 10000
+    eval_episodes: 20
+    params: {}
+
+# task name -> environment id and dataset (the datasets are made here with `sb3-road collect TASK`)
+tasks:
+  pointmaze-medium-diverse: {env: sb3_road/PointMaze-Medium-Eval-v0, dataset: sb3_road/pointmaze-medium-diverse-v0}
+  pointmaze-large-diverse: {env: sb3_road/PointMaze-Large-Eval-v0, dataset: sb3_road/pointmaze-large-diverse-v0}
+  door-cloned: {env: sb3_road/door-binary-v0, dataset: sb3_road/door-cloned-v0}
+  relocate-cloned: {env: sb3_road/relocate-binary-v0, dataset: sb3_road/relocate-cloned-v0}
+  pen-cloned: {env: sb3_road/pen-binary-v0, dataset: sb3_road/pen-cloned-v0}
+  door-cloned-low: {env: sb3_road/door-binary-v0, dataset: sb3_road/door-cloned-low-v0}
+
+methods:
+  main: [fixed:0.0, fixed:0.1, fixed:0.2, fixed:0.3, fixed:0.4, fixed:0.5, buffer, decreasing, uniform, road, road:bonus=ucb1]
+  appendix: [discounted-ucb, sliding-window-ucb, delayed-ucb]
+  sensitivity: [road:c=0.1, road:c=0.5, road:c=2, road:bonus=ucb1:c=0.1, road:bonus=ucb1:c=0.5, road:bonus=ucb1:c=2]
+
+# the grid: each block is tasks x backbones x methods x seeds
+grid:
+  - {tasks: [pointmaze-medium-diverse, pointmaze-large-diverse, door-cloned, relocate-cloned, pen-cloned, door-cloned-low], backbones: [calql], methods: main}
+  - {tasks: [pointmaze-medium-diverse, door-cloned], backbones: [cql], methods: main}
+  - {tasks: [pointmaze-medium-diverse, door-cloned], backbones: [calql], methods: appendix}
+  - {tasks: [pointmaze-medium-diverse, door-cloned], backbones: [calql], methods: sensitivity}

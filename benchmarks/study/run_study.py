@@ -1,0 +1,195 @@
+"""
+Run the study's grid (``benchmarks/study/protocol.yml``) as plain ``sb3-road train`` processes.
+
+Each (task, backbone, seed) is pre-trained once (``--online-steps 0``); every method then fine-tunes from that saved
+model (``--pretrained``). Runs that already finished are skipped, so the same command continues an interrupted
+grid. Fine-tuning runs are ordered seed by seed (all methods of seed 0 first), so that a partial grid is balanced.
+
+    python benchmarks/study/run_study.py --out runs/study --workers 2                 # the whole CPU grid
+    python benchmarks/study/run_study.py --out runs/study --phase pretrain            # scores after pre-training only
+    python benchmarks/study/run_study.py --out runs/study --tasks door-cloned --methods road fixed:0.3 --seeds 0 1
+    python benchmarks/study/run_study.py --dry-run                                    # print the commands
+
+Each process runs with one torch thread (the fastest on shared cores, measured in issue 6); ``--workers`` processes
+run at once. Logs go to ``OUT/logs/``; failures are listed in ``OUT/failed.txt`` and do not stop the grid.
+"""
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+
+import yaml
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(os.path.dirname(HERE))
+
+
+@dataclass
+class Job:
+    """One ``sb3-road train`` run of the grid."""
+
+    name: str
+    out: str
+    args: list[str]
+    depends_on: "Job | None" = None
+    state: str = "waiting"  # waiting, running, done, failed, skipped
+    dependents: list["Job"] = field(default_factory=list)
+
+
+def safe(text: str) -> str:
+    """:return: ``text`` as a folder name (the CLI's rule: ``/`` and ``:`` become ``_``)"""
+    return "".join(char if char.isalnum() or char in "-_.=" else "_" for char in text)
+
+
+def finished(path: str) -> bool:
+    """:return: whether ``path`` holds a finished run (the run files and its summary)"""
+    names = ("config.yml", "progress.csv", "model.zip", "summary.yml")
+    return all(os.path.isfile(os.path.join(path, name)) for name in names)
+
+
+def load_protocol(path: str, preset: str) -> tuple[dict, dict]:
+    with open(path) as file:
+        protocol = yaml.safe_load(file)
+    if preset not in protocol["presets"]:
+        raise SystemExit(f"Unknown preset {preset!r}: use one of {', '.join(protocol['presets'])}.")
+    return protocol, protocol["presets"][preset]
+
+
+def cells(protocol: dict, tasks, backbones, methods, seeds) -> list[tuple[str, str, str, int]]:
+    """:return: the ``(task, backbone, method, seed)`` cells of the grid that pass the filters, without repeats"""
+    out: list[tuple[str, str, str, int]] = []
+    for block in protocol["grid"]:
+        block_methods = protocol["methods"][block["methods"]]
+        for seed in seeds:
+            for task in block["tasks"]:
+                for backbone in block["backbones"]:
+                    for method in block_methods:
+                        if (tasks and task not in tasks) or (backbones and backbone not in backbones):
+                            continue
+                        if methods and method not in methods:
+                            continue
+                        cell = (task, backbone, method, seed)
+                        if cell not in out:
+                            out.append(cell)
+    return out
+
+
+def base_args(protocol: dict, preset: dict, task: str, backbone: str, seed: int) -> list[str]:
+    spec = protocol["tasks"][task]
+    args = [
+        os.path.join(ROOT, "zoo_configs", f"{backbone}.yml"),
+        "--env", spec["env"], "--dataset", spec["dataset"], "--algo", backbone, "--seed", str(seed),
+        "--eval-every", str(preset["eval_every"]), "--eval-episodes", str(preset["eval_episodes"]),
+    ]  # fmt: skip
+    if preset.get("offline_steps") is not None:
+        args += ["--offline-steps", str(preset["offline_steps"])]
+    for key, value in (preset.get("params") or {}).items():
+        args += ["-p", f"{key}={value}"]
+    return args
+
+
+def make_jobs(protocol: dict, preset: dict, grid: list[tuple[str, str, str, int]], out: str, phase: str) -> list[Job]:
+    pretrain: dict[tuple[str, str, int], Job] = {}
+    jobs: list[Job] = []
+    for task, backbone, _, seed in grid:
+        key = (task, backbone, seed)
+        if key not in pretrain:
+            folder = os.path.join(out, "pretrain", task, backbone, f"s{seed}")
+            args = [*base_args(protocol, preset, task, backbone, seed), "--online-steps", "0", "--mixing", "fixed:0.5"]
+            pretrain[key] = Job(f"pretrain {task} {backbone} s{seed}", folder, args)
+            jobs.append(pretrain[key])
+    if phase == "pretrain":
+        return jobs
+    for task, backbone, method, seed in grid:
+        parent = pretrain[(task, backbone, seed)]
+        folder = os.path.join(out, "finetune", task, backbone, safe(method), f"s{seed}")
+        args = [*base_args(protocol, preset, task, backbone, seed), "--mixing", method, "--pretrained", parent.out]
+        if preset.get("online_steps") is not None:
+            args += ["--online-steps", str(preset["online_steps"])]
+        job = Job(f"finetune {task} {backbone} {method} s{seed}", folder, args, depends_on=parent)
+        parent.dependents.append(job)
+        jobs.append(job)
+    return jobs
+
+
+def run(jobs: list[Job], workers: int, out: str) -> int:
+    """Run the jobs, at most ``workers`` at once, each after the job it depends on. :return: the number that failed"""
+    logs = os.path.join(out, "logs")
+    os.makedirs(logs, exist_ok=True)
+    for job in jobs:
+        if finished(job.out):
+            job.state = "done"
+    todo = [job for job in jobs if job.state == "waiting"]
+    print(f"{len(jobs)} runs in the grid, {len(jobs) - len(todo)} already finished, {len(todo)} to run", flush=True)
+    running: dict[subprocess.Popen, tuple[Job, float]] = {}
+    failed = 0
+    environment = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    while todo or running:
+        for process, (job, start) in list(running.items()):
+            code = process.poll()
+            if code is None:
+                continue
+            del running[process]
+            job.state = "done" if code == 0 and finished(job.out) else "failed"
+            done = sum(j.state == "done" for j in jobs)
+            print(f"[{done}/{len(jobs)}] {job.state:6s} {time.time() - start:6.0f} s  {job.name}", flush=True)
+            if job.state == "failed":
+                failed += 1
+                with open(os.path.join(out, "failed.txt"), "a") as file:
+                    file.write(f"{job.name}\t{job.out}\texit {code}\n")
+                for dependent in job.dependents:
+                    dependent.state = "skipped"
+        todo = [job for job in todo if job.state == "waiting"]
+        ready = [job for job in todo if job.depends_on is None or job.depends_on.state == "done"]
+        while ready and len(running) < workers:
+            job = ready.pop(0)
+            todo.remove(job)
+            job.state = "running"
+            os.makedirs(os.path.dirname(job.out), exist_ok=True)
+            command = ["sb3-road", "train", *job.args, "--out", job.out, "--num-threads", "1", "--no-progress"]
+            log = open(os.path.join(logs, safe(job.name) + ".log"), "w")
+            log.write(" ".join(command) + "\n")
+            log.flush()
+            running[subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=environment)] = (job, time.time())
+        if not ready and not running and todo:
+            break  # everything left waits on a failed run
+        time.sleep(1.0)
+    skipped = [job for job in jobs if job.state == "skipped"]
+    if skipped:
+        print(f"{len(skipped)} runs skipped because the pre-training they need failed", flush=True)
+    return failed
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--protocol", default=os.path.join(HERE, "protocol.yml"))
+    parser.add_argument("--preset", default="cpu")
+    parser.add_argument("--out", default="runs/study")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--phase", choices=["pretrain", "all"], default="all")
+    parser.add_argument("--tasks", nargs="*")
+    parser.add_argument("--backbones", nargs="*")
+    parser.add_argument("--methods", nargs="*")
+    parser.add_argument("--seeds", nargs="*", type=int)
+    parser.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
+    args = parser.parse_args(argv)
+    protocol, preset = load_protocol(args.protocol, args.preset)
+    unknown = [task for task in args.tasks or [] if task not in protocol["tasks"]]
+    if unknown:
+        raise SystemExit(f"Unknown task(s) {unknown}: the protocol has {', '.join(protocol['tasks'])}.")
+    grid = cells(protocol, args.tasks, args.backbones, args.methods, args.seeds or preset["seeds"])
+    if not grid:
+        raise SystemExit("No run matches the filters.")
+    jobs = make_jobs(protocol, preset, grid, args.out, args.phase)
+    if args.dry_run:
+        for job in jobs:
+            print("sb3-road train " + " ".join(job.args) + f" --out {job.out}")
+        return 0
+    return 1 if run(jobs, args.workers, args.out) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

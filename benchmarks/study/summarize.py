@@ -1,0 +1,183 @@
+"""
+Summarise the study's runs (``benchmarks/study/run_study.py``): one row per run, one table per task and backbone.
+
+    python benchmarks/study/summarize.py --runs runs/study --out benchmarks/study/results
+
+Writes into ``--out``:
+
+- ``runs.csv``: task, backbone, method, seed, the score after pre-training (the pre-training run's own evaluation),
+  the lowest score in the first 10% of the online phase, the final score, the area under the curve (the mean of the
+  normalized score over the online phase, trapezoids between evaluations), online steps, wall time;
+- ``pretrain.csv``: the score after pre-training of every pre-training run;
+- ``tables.md``: per task and backbone, mean ± standard error over seeds for every method; the best fixed ratio
+  (by final score) is marked, and each ROAD row says whether it is above it, within noise of it, or below it
+  (within noise: the difference of the means is at most twice its standard error);
+- ``raw.tar.xz``: every run's ``config.yml``, ``progress.csv``, ``mixing_history.csv`` and ``summary.yml``.
+"""
+
+import argparse
+import csv
+import glob
+import io
+import math
+import os
+import tarfile
+
+import numpy as np
+import yaml
+
+STEP, SCORE = "time/total_timesteps", "eval/normalized_score"
+RAW_FILES = ("config.yml", "progress.csv", "mixing_history.csv", "summary.yml")
+METRICS = ("pretrain_score", "min_first_10pct", "final_score", "auc")
+
+
+def evaluations(path: str) -> tuple[np.ndarray, np.ndarray]:
+    """:return: the steps and normalized scores of a run's evaluations"""
+    steps, scores = [], []
+    with open(os.path.join(path, "progress.csv"), newline="") as file:
+        for row in csv.DictReader(file):
+            if row.get(SCORE, "") != "" and row.get(STEP, "") != "":
+                steps.append(float(row[STEP]))
+                scores.append(float(row[SCORE]))
+    return np.asarray(steps), np.asarray(scores)
+
+
+def run_row(path: str, root: str) -> dict:
+    config = yaml.safe_load(open(os.path.join(path, "config.yml")))
+    summary = yaml.safe_load(open(os.path.join(path, "summary.yml")))
+    parts = os.path.relpath(path, os.path.join(root, "finetune")).split(os.sep)
+    steps, scores = evaluations(path)
+    total = float(config["online_steps"])
+    early = scores[(steps > 0) & (steps <= 0.1 * total)]
+    auc = float(np.trapezoid(scores, steps) / (steps[-1] - steps[0])) if len(steps) > 1 else math.nan
+    pretrain_score = math.nan
+    if config.get("pretrained") and os.path.isdir(config["pretrained"]):
+        _, pre_scores = evaluations(config["pretrained"])
+        pretrain_score = float(pre_scores[0]) if len(pre_scores) else math.nan
+    return {
+        "task": parts[0],
+        "backbone": parts[1],
+        "method": config.get("mixing"),
+        "seed": int(config["seed"]),
+        "pretrain_score": pretrain_score,
+        "start_score": float(scores[0]) if len(scores) else math.nan,
+        "min_first_10pct": float(early.min()) if len(early) else math.nan,
+        "final_score": float(scores[-1]) if len(scores) else math.nan,
+        "auc": auc,
+        "online_steps": int(summary.get("online_steps", 0)),
+        "wall_time_s": summary.get("wall_time_s"),
+        "path": os.path.relpath(path, root),
+    }
+
+
+def mean_se(values: list[float]) -> tuple[float, float]:
+    values = [v for v in values if not math.isnan(v)]
+    if not values:
+        return math.nan, math.nan
+    se = float(np.std(values, ddof=1) / math.sqrt(len(values))) if len(values) > 1 else math.nan
+    return float(np.mean(values)), se
+
+
+def tables(rows: list[dict]) -> str:
+    lines = []
+    for task, backbone in sorted({(r["task"], r["backbone"]) for r in rows}):
+        cell = [r for r in rows if r["task"] == task and r["backbone"] == backbone]
+        methods = sorted({r["method"] for r in cell}, key=_method_order)
+        stats = {}
+        for method in methods:
+            mine = [r for r in cell if r["method"] == method]
+            stats[method] = {
+                key: mean_se([r[key] for r in mine]) for key in ("pretrain_score", "min_first_10pct", "final_score", "auc")
+            }
+            stats[method]["n"] = len(mine)
+        fixed = [m for m in methods if m.startswith("fixed:")]
+        best = max(fixed, key=lambda m: stats[m]["final_score"][0]) if fixed else None
+        lines += [f"### {task}, {backbone}", ""]
+        lines += [
+            "| method | seeds | after pre-training | lowest in first 10% | final | AUC | vs best fixed |",
+            "| --- | ---: | ---: | ---: | ---: | ---: | --- |",
+        ]
+        for method in methods:
+            s = stats[method]
+            mark = ""
+            if method == best:
+                mark = "**best fixed**"
+            elif best is not None and method.startswith("road"):
+                mark = _compare(s["final_score"], stats[best]["final_score"])
+            cells = [_fmt(*s[key]) for key in METRICS]
+            lines.append(f"| {method} | {s['n']} | " + " | ".join(cells) + f" | {mark} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _compare(mine: tuple[float, float], best: tuple[float, float]) -> str:
+    (m1, s1), (m2, s2) = mine, best
+    noise = 2 * math.sqrt((0 if math.isnan(s1) else s1) ** 2 + (0 if math.isnan(s2) else s2) ** 2)
+    if m1 - m2 > noise:
+        return "above"
+    if m2 - m1 > noise:
+        return "below"
+    return "within noise"
+
+
+def _fmt(mean: float, se: float) -> str:
+    if math.isnan(mean):
+        return "-"
+    return f"{mean:.2f}" if math.isnan(se) else f"{mean:.2f} ± {se:.2f}"
+
+
+def _method_order(method: str) -> tuple[int, str]:
+    order = ("fixed:", "buffer", "decreasing", "uniform", "road", "discounted", "sliding", "delayed")
+    return next((i for i, prefix in enumerate(order) if method.startswith(prefix)), len(order)), method
+
+
+def write_csv(path: str, rows: list[dict]) -> None:
+    if not rows:
+        return
+    with open(path, "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def finished_runs(root: str, phase: str) -> list[str]:
+    return sorted(
+        os.path.dirname(p)
+        for p in glob.glob(os.path.join(root, phase, "**", "summary.yml"), recursive=True)
+        if os.path.isfile(os.path.join(os.path.dirname(p), "progress.csv"))
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--runs", default="runs/study")
+    parser.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
+    args = parser.parse_args(argv)
+    os.makedirs(args.out, exist_ok=True)
+    pre_rows = []
+    for path in finished_runs(args.runs, "pretrain"):
+        task, backbone, seed = os.path.relpath(path, os.path.join(args.runs, "pretrain")).split(os.sep)
+        _, scores = evaluations(path)
+        pre_rows.append(
+            {"task": task, "backbone": backbone, "seed": int(seed[1:]), "score": float(scores[0]) if len(scores) else math.nan}
+        )
+    write_csv(os.path.join(args.out, "pretrain.csv"), pre_rows)
+    rows = [run_row(path, args.runs) for path in finished_runs(args.runs, "finetune")]
+    write_csv(os.path.join(args.out, "runs.csv"), rows)
+    with open(os.path.join(args.out, "tables.md"), "w") as file:
+        file.write(tables(rows))
+    with tarfile.open(os.path.join(args.out, "raw.tar.xz"), "w:xz") as archive:
+        for path in finished_runs(args.runs, "pretrain") + finished_runs(args.runs, "finetune"):
+            for name in RAW_FILES:
+                source = os.path.join(path, name)
+                if os.path.isfile(source):
+                    data = open(source, "rb").read()
+                    info = tarfile.TarInfo(os.path.join(os.path.relpath(path, args.runs), name))
+                    info.size, info.mtime = len(data), 0
+                    archive.addfile(info, io.BytesIO(data))
+    print(f"{len(pre_rows)} pre-training runs, {len(rows)} fine-tuning runs -> {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
