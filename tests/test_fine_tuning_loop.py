@@ -71,3 +71,29 @@ def test_step_by_step_loop_replays_the_first_rows(point_dataset):
     model.learn(20)
     online_rows_held, rows = batches[0]
     assert online_rows_held == 1 and max(Counter(rows).values()) == len(rows) == 58
+
+
+@pytest.mark.parametrize("orthogonal_init", [True, False])
+def test_initial_policy_std_is_the_references(orthogonal_init, point_dataset):
+    """log_std_offset=-1 (JaxCQL / Cal-QL): a fresh policy's std before the tanh is about exp(-1), not about 1."""
+    import torch as th
+
+    observations = th.as_tensor(point_dataset.observations[:256])
+    std = {}
+    for offset in (-1.0, 0.0):
+        model = CalQL(
+            "MlpPolicy",
+            PointEnv(),
+            replay_buffer_kwargs=dict(dataset=point_dataset),
+            policy_kwargs=dict(net_arch=[16, 16], orthogonal_init=orthogonal_init, log_std_offset=offset),
+            seed=0,
+            device="cpu",
+        )
+        with th.no_grad():
+            _, log_std, _ = model.actor.get_action_dist_params(observations)
+        std[offset] = log_std.exp().mean().item()
+    default = CalQL("MlpPolicy", PointEnv(), replay_buffer_kwargs=dict(dataset=point_dataset), seed=0, device="cpu")
+    assert default.actor.log_std_offset == -1.0
+    assert std[-1.0] == pytest.approx(std[0.0] * np.exp(-1.0), rel=1e-5)
+    if orthogonal_init:  # heads start near zero: the offset sets the std
+        assert std[-1.0] == pytest.approx(np.exp(-1.0), abs=0.02)

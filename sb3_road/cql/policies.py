@@ -229,6 +229,9 @@ class CQLActor(Actor):
 
     :param log_std_bounds: the log standard deviation is clamped to this range
     :param orthogonal_init: orthogonal initialisation (gain sqrt(2) for hidden layers, 1e-2 for the heads)
+    :param log_std_offset: added to the log-std head's output before the clamp. The default -1 is the reference
+        implementations' ``log_std_offset`` (JaxCQL, nakamotoo/Cal-QL): a fresh policy starts with a standard
+        deviation of about exp(-1) = 0.37 before the tanh, instead of about 1
     """
 
     def __init__(
@@ -236,6 +239,7 @@ class CQLActor(Actor):
         *args,
         log_std_bounds: tuple[float, float] = (-20.0, 2.0),
         orthogonal_init: bool = False,
+        log_std_offset: float = -1.0,
         **kwargs,
     ):
         super().__init__(*args, **kwargs)
@@ -245,6 +249,7 @@ class CQLActor(Actor):
         if not low < high:
             raise ValueError(f"log_std_bounds must be (low, high) with low < high, got {log_std_bounds}.")
         self.log_std_bounds = (float(low), float(high))
+        self.log_std_offset = float(log_std_offset)
         self.orthogonal_init = orthogonal_init
         if orthogonal_init:
             for module in self.latent_pi:
@@ -257,13 +262,15 @@ class CQLActor(Actor):
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(log_std_bounds=self.log_std_bounds, orthogonal_init=self.orthogonal_init)
+        data.update(
+            log_std_bounds=self.log_std_bounds, orthogonal_init=self.orthogonal_init, log_std_offset=self.log_std_offset
+        )
         return data
 
     def get_action_dist_params(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor, dict[str, th.Tensor]]:
         features = self.extract_features(obs, self.features_extractor)
         latent_pi = self.latent_pi(features)
-        log_std = th.clamp(self.log_std(latent_pi), *self.log_std_bounds)  # type: ignore[operator]
+        log_std = th.clamp(self.log_std(latent_pi) + self.log_std_offset, *self.log_std_bounds)  # type: ignore[operator]
         return self.mu(latent_pi), log_std, {}
 
     @staticmethod
@@ -483,6 +490,7 @@ class CQLPolicy(SACPolicy):
     :param share_features_extractor: share the features extractor between actor and critic
     :param orthogonal_init: orthogonal initialisation of actor and critics
     :param log_std_bounds: clamp range of the actor's log standard deviation
+    :param log_std_offset: added to the actor's log-std output (-1: the reference implementations' initial std 0.37)
     :param use_sde: not supported (SB3's algorithms pass it; must be False)
     """
 
@@ -506,6 +514,7 @@ class CQLPolicy(SACPolicy):
         share_features_extractor: bool = False,
         orthogonal_init: bool = False,
         log_std_bounds: tuple[float, float] = (-20.0, 2.0),
+        log_std_offset: float = -1.0,
         use_sde: bool = False,
     ):
         if use_sde:
@@ -516,6 +525,7 @@ class CQLPolicy(SACPolicy):
             optimizer_kwargs = dict(fused=True)
         self.orthogonal_init = orthogonal_init
         self.log_std_bounds = tuple(log_std_bounds)
+        self.log_std_offset = float(log_std_offset)
         super().__init__(
             observation_space,
             action_space,
@@ -535,14 +545,19 @@ class CQLPolicy(SACPolicy):
         data = super()._get_constructor_parameters()
         for key in ("use_sde", "log_std_init", "use_expln", "clip_mean"):
             data.pop(key, None)
-        data.update(orthogonal_init=self.orthogonal_init, log_std_bounds=self.log_std_bounds)
+        data.update(
+            orthogonal_init=self.orthogonal_init, log_std_bounds=self.log_std_bounds, log_std_offset=self.log_std_offset
+        )
         return data
 
     def make_actor(self, features_extractor: BaseFeaturesExtractor | None = None) -> CQLActor:
         actor_kwargs = self._update_features_extractor(self.actor_kwargs, features_extractor)
-        return CQLActor(**actor_kwargs, log_std_bounds=self.log_std_bounds, orthogonal_init=self.orthogonal_init).to(
-            self.device
-        )
+        return CQLActor(
+            **actor_kwargs,
+            log_std_bounds=self.log_std_bounds,
+            orthogonal_init=self.orthogonal_init,
+            log_std_offset=self.log_std_offset,
+        ).to(self.device)
 
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> EnsembleCritic:  # type: ignore[override]
         critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
