@@ -10,7 +10,7 @@ presets:
   # sized for the project's 2-core machine (no GPU): small critics, fewer sampled actions and steps than the paper
   cpu:
     seeds: [0, 1, 2, 3, 4]
-    offline_steps: 10000
+    offline_steps: 5000
     online_steps: 10000
     eval_every: 1000
     eval_episodes: 20
