@@ -59,6 +59,9 @@ ZOO_IGNORED = ("n_envs", "normalize", "frame_stack", "env_wrapper", "vec_env_wra
 #: The callback that carries the mixing spec in rl-zoo3 files.
 ZOO_MIXING_CALLBACK = "sb3_road.zoo.MixingSpecCallback"
 
+#: The buffer mode of the ``balanced-replay`` spec: a BalancedReplayBuffer and its BalancedReplayCallback.
+BALANCED_REPLAY_MODE = "balanced-replay"
+
 #: Arguments the run sets itself and that a configuration may not give.
 RESERVED = ("env", "seed", "device", "verbose", "tensorboard_log", "_init_setup_model")
 
@@ -414,7 +417,8 @@ def mixing_from_spec(spec: str, seed: int | None = None) -> tuple[Any, str]:
 
     :param spec: e.g. ``road``, ``road:c=0.5``, ``fixed:0.3``, ``buffer``
     :param seed: seed of the strategy's random generator
-    :return: ``(strategy or None, buffer mode)``; ``buffer`` has no strategy and mode ``"buffer"``
+    :return: ``(strategy or None, buffer mode)``; ``buffer`` has no strategy and mode ``"buffer"``; ``balanced-replay``
+        gives its :class:`~sb3_road.mixing.BalancedReplaySettings` and mode ``"balanced-replay"``
     """
     if not isinstance(spec, str) or not spec:
         raise ValueError(f"The mixing spec must be a non-empty string such as 'road' or 'fixed:0.3', not {spec!r}.")
@@ -479,8 +483,17 @@ def build_model(
         raise ValueError(f"Dataset {resolved['dataset']!r} does not match environment {resolved['env']!r}: {error}") from error
 
     strategy, mode = mixing_from_spec(resolved["mixing"], seed=resolved["seed"])
+    buffer_class: type = MixedReplayBuffer
     buffer_kwargs = dict(resolved.get("replay_buffer_kwargs") or {})
     buffer_kwargs.update(dataset=dataset, offline_fraction=float(resolved["offline_fraction"]), mode=mode)
+    balanced_replay = None
+    if mode == BALANCED_REPLAY_MODE:
+        # Balanced Replay: the buffer samples by priority, and its callback trains the density-ratio network
+        from sb3_road.common.balanced_replay import BalancedReplayBuffer
+
+        balanced_replay, strategy, buffer_class = strategy, None, BalancedReplayBuffer
+        buffer_kwargs.pop("offline_fraction")
+        buffer_kwargs.update(init_online_fraction=balanced_replay.init_online_fraction)
 
     skip = set(RUN_DEFAULTS) | {"replay_buffer_kwargs"}
     kwargs = {key: value for key, value in resolved.items() if key not in skip}
@@ -488,7 +501,7 @@ def build_model(
         kwargs["offline_steps"] = resolved["offline_steps"]
     if "train_freq" in kwargs and isinstance(kwargs["train_freq"], list):
         kwargs["train_freq"] = tuple(kwargs["train_freq"])
-    kwargs.update(replay_buffer_class=MixedReplayBuffer, replay_buffer_kwargs=buffer_kwargs)
+    kwargs.update(replay_buffer_class=buffer_class, replay_buffer_kwargs=buffer_kwargs)
     resolved_out = _plain(resolved)  # before the constructor, which fills policy_kwargs in place
     resolved_out["dataset"] = resolved["dataset"] if isinstance(resolved["dataset"], (str, os.PathLike)) else dataset.source
     try:
@@ -507,6 +520,8 @@ def build_model(
     callbacks = []
     if strategy is not None:
         callbacks.append(make_mixing_callback(strategy, resolved["mixing_kwargs"]))
+    if balanced_replay is not None:
+        callbacks.append(make_balanced_replay_callback(balanced_replay, resolved["mixing_kwargs"]))
     info = BuildInfo(
         config=resolved_out,
         algorithm_kwargs=kwargs,
@@ -529,6 +544,30 @@ def make_mixing_callback(strategy: Any, mixing_kwargs: dict[str, Any] | None = N
         return MixingCallback(strategy, **dict(mixing_kwargs or {}))
     except TypeError as error:
         raise ValueError(f"Bad mixing_kwargs {mixing_kwargs!r}: {error}") from error
+
+
+def make_balanced_replay_callback(settings: Any, mixing_kwargs: dict[str, Any] | None = None):
+    """
+    :param settings: the :class:`~sb3_road.mixing.BalancedReplaySettings` of a ``balanced-replay`` spec
+    :param mixing_kwargs: further keyword arguments of ``BalancedReplayCallback`` (``learning_rate``, ``batch_size``,
+        ``net_arch``)
+    :return: the callback that trains the density-ratio network and writes the priorities
+    """
+    from sb3_road.common.callbacks import BalancedReplayCallback
+
+    kwargs = dict(mixing_kwargs or {})
+    ignored = sorted(key for key in kwargs if key in ("update_every_episodes", "update_every_steps", "reward"))
+    if ignored:
+        # the config files set them for ROAD's callback; Balanced Replay updates at every gradient step
+        warnings.warn(f"balanced-replay has no update interval or reward: mixing_kwargs {', '.join(ignored)} ignored.")
+        for key in ignored:
+            kwargs.pop(key)
+    try:
+        return BalancedReplayCallback(temperature=settings.temperature, **kwargs)
+    except TypeError as error:
+        raise ValueError(
+            f"Bad mixing_kwargs {mixing_kwargs!r} for balanced-replay (it takes learning_rate, batch_size, net_arch): {error}"
+        ) from error
 
 
 def _plain(value: Any) -> Any:

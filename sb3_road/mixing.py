@@ -31,6 +31,7 @@ import numpy as np
 __all__ = [
     "STRATEGIES",
     "UCB",
+    "BalancedReplaySettings",
     "Decreasing",
     "DelayedUCB",
     "DiscountedUCB",
@@ -657,6 +658,48 @@ STRATEGIES: dict[str, type[MixingStrategy]] = {
 
 #: the name of the paper's Buffer baseline: not a strategy but the buffer mode "buffer" of MixedReplayBuffer
 BUFFER_SPEC = "buffer"
+#: the name of Balanced Replay (Appendix F): not a strategy but a buffer, BalancedReplayBuffer, sampled by priority
+BALANCED_REPLAY_SPEC = "balanced-replay"
+
+
+@dataclass(frozen=True)
+class BalancedReplaySettings:
+    """
+    What the spec ``balanced-replay[:init_online_fraction=f][:temperature=T]`` selects: Balanced Replay (Lee et al.
+    2022), in which no strategy chooses ``m``; a prioritized buffer
+    (:class:`~sb3_road.common.balanced_replay.BalancedReplayBuffer`, with ``init_online_fraction``) and the
+    density-ratio update (:class:`~sb3_road.common.callbacks.BalancedReplayCallback`, with ``temperature``) do.
+
+    :param init_online_fraction: the online share new online transitions start at, in (0, 1) (default 0.5)
+    :param temperature: ``T`` of the priorities ``w^(1/T)``, > 0 (default 5)
+    """
+
+    init_online_fraction: float = 0.5
+    temperature: float = 5.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.init_online_fraction < 1.0:
+            raise ValueError(f"`init_online_fraction` must be in (0, 1), got {self.init_online_fraction}")
+        if not self.temperature > 0.0 or not math.isfinite(self.temperature):
+            raise ValueError(f"`temperature` must be a positive number, got {self.temperature}")
+
+
+def _parse_balanced_replay(spec: str, fields: list[str]) -> BalancedReplaySettings:
+    known = ("init_online_fraction", "temperature")
+    kwargs: dict[str, float] = {}
+    for position, field in enumerate(fields):
+        if "=" in field:
+            arg, text = (part.strip() for part in field.split("=", 1))
+        elif position == 0:
+            arg, text = "init_online_fraction", field
+        else:
+            raise ValueError(f"Only the first field of a mixing spec may be a bare value, got {field!r} in {spec!r}")
+        if arg not in known:
+            raise _unknown(f"argument of {BALANCED_REPLAY_SPEC!r}", arg, list(known))
+        if arg in kwargs:
+            raise ValueError(f"`{arg}` is given twice in the mixing spec {spec!r}")
+        kwargs[arg] = _convert(arg, text)
+    return BalancedReplaySettings(**kwargs)
 
 # the argument a bare value sets in a spec such as "fixed:0.3"
 _POSITIONAL: dict[type[MixingStrategy], str] = {
@@ -690,7 +733,7 @@ def make_strategy(name: str, **kwargs: Any) -> MixingStrategy:
     """
     key = name.strip().lower()
     if key not in STRATEGIES:
-        raise _unknown("mixing strategy", name, [*STRATEGIES, BUFFER_SPEC])
+        raise _unknown("mixing strategy", name, [*STRATEGIES, BUFFER_SPEC, BALANCED_REPLAY_SPEC])
     cls = STRATEGIES[key]
     parameters = _strategy_parameters(cls)
     for arg in kwargs:
@@ -715,7 +758,7 @@ def _convert(arg: str, text: str) -> Any:
         raise ValueError(f"Cannot read `{arg}` from {text!r} in the mixing spec") from None
 
 
-def parse_mixing_spec(spec: str, seed: int | None = None) -> tuple[MixingStrategy | None, str]:
+def parse_mixing_spec(spec: str, seed: int | None = None) -> tuple[MixingStrategy | BalancedReplaySettings | None, str]:
     """
     Read a mixing configuration such as ``"road"``, ``"road:c=0.5"``, ``"fixed:0.3"``,
     ``"uniform:arms=0.1,0.3,0.5"`` or ``"buffer"``.
@@ -726,7 +769,8 @@ def parse_mixing_spec(spec: str, seed: int | None = None) -> tuple[MixingStrateg
 
     :param spec: the configuration string
     :param seed: seed given to strategies that take one, unless the spec sets ``seed``
-    :return: ``(strategy, buffer_mode)``: ``(None, "buffer")`` for the Buffer baseline, else ``(strategy, "mixed")``
+    :return: ``(strategy, buffer_mode)``: ``(None, "buffer")`` for the Buffer baseline,
+        ``(BalancedReplaySettings(...), "balanced-replay")`` for Balanced Replay, else ``(strategy, "mixed")``
     """
     if not isinstance(spec, str) or not spec.strip():
         raise ValueError(f"`spec` must be a non-empty string such as 'road' or 'fixed:0.3', got {spec!r}")
@@ -736,8 +780,10 @@ def parse_mixing_spec(spec: str, seed: int | None = None) -> tuple[MixingStrateg
         if fields:
             raise ValueError(f"The 'buffer' baseline takes no arguments, got {spec!r}")
         return None, "buffer"
+    if name == BALANCED_REPLAY_SPEC:
+        return _parse_balanced_replay(spec, fields), BALANCED_REPLAY_SPEC
     if name not in STRATEGIES:
-        raise _unknown("mixing strategy", name, [*STRATEGIES, BUFFER_SPEC])
+        raise _unknown("mixing strategy", name, [*STRATEGIES, BUFFER_SPEC, BALANCED_REPLAY_SPEC])
     cls = STRATEGIES[name]
     parameters = _strategy_parameters(cls)
     kwargs: dict[str, Any] = {}

@@ -9,6 +9,7 @@ The run folder (see ``docs/cli.md``)::
     progress.csv          SB3's CSV logger: time/total_timesteps, eval/normalized_score, road/mixing_ratio, train/...
     mixing_history.csv    step,m,reward: one row per choice of the mixing strategy
     mixing_state.json     the strategy's whole state (for --resume)
+    balanced_replay.pt    with --mixing balanced-replay: the density-ratio network and its optimizer (for --resume)
     model.zip             the final model; checkpoints/ holds the intermediate ones (checkpoint_every)
     events.out.tfevents.* TensorBoard logs
     summary.yml           the numbers of the final summary
@@ -33,6 +34,8 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Check
 from sb3_road.config import OFFLINE_ALGORITHMS, BuildInfo, build_model
 
 RUN_FILES = ("config.yml", "progress.csv", "model.zip")
+#: Balanced Replay's density-ratio network and its optimizer (for --resume)
+BALANCED_REPLAY_STATE = "balanced_replay.pt"
 
 
 @dataclass
@@ -171,7 +174,7 @@ class EvalAndProgressCallback(BaseCallback):
 
     def _mixing_ratio(self) -> float | None:
         buffer = getattr(self.model, "replay_buffer", None)
-        if buffer is None or getattr(buffer, "mode", "mixed") == "buffer":
+        if buffer is None or getattr(buffer, "mode", "mixed") != "mixed":
             return None
         return float(buffer.offline_fraction)
 
@@ -365,14 +368,20 @@ def _run_in(
 ) -> RunResult:
     from stable_baselines3.common.logger import configure
 
+    from sb3_road.common.callbacks import BalancedReplayCallback, MixingCallback
+
     model, callbacks, info = build_model(config, overrides, env_id, tensorboard_log=None, verbose=verbose)
     resolved = info.config
-    mixing_callback = callbacks[0] if callbacks else None
+    mixing_callback = next((callback for callback in callbacks if isinstance(callback, MixingCallback)), None)
+    balanced_replay = next((callback for callback in callbacks if isinstance(callback, BalancedReplayCallback)), None)
     if resuming:
         model = model.load(os.path.join(staging, "model.zip"), env=model.get_env(), device=resolved["device"])
         state_path = os.path.join(staging, "mixing_state.json")
         if mixing_callback is not None and os.path.isfile(state_path):
             mixing_callback.load_mixing_state(state_path)
+        br_path = os.path.join(staging, BALANCED_REPLAY_STATE)
+        if balanced_replay is not None and os.path.isfile(br_path):
+            balanced_replay.load_state(br_path)
         os.replace(os.path.join(staging, "progress.csv"), os.path.join(staging, "progress.previous.csv"))
     _write_yaml(os.path.join(staging, "config.yml"), resolved)
     model.set_logger(configure(staging, _log_formats()))
@@ -409,6 +418,8 @@ def _run_in(
     if mixing_callback is not None:
         result.mixing_history = list(mixing_callback.history)
         mixing_callback.save_mixing_state(os.path.join(staging, "mixing_state.json"))
+    if balanced_replay is not None:
+        balanced_replay.save_state(os.path.join(staging, BALANCED_REPLAY_STATE))
     _write_history(os.path.join(staging, "mixing_history.csv"), result.mixing_history)
     model.logger.close()
     if resuming:

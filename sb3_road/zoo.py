@@ -44,7 +44,12 @@ class MixingSpecCallback(MixingCallback):
     def __init__(self, spec: str = "road", seed: int | None = None, **kwargs: Any) -> None:
         from sb3_road.mixing import parse_mixing_spec
 
-        strategy, _ = parse_mixing_spec(spec, seed=seed)
+        strategy, mode = parse_mixing_spec(spec, seed=seed)
+        if mode == "balanced-replay":
+            raise ValueError(
+                "balanced-replay is a buffer (BalancedReplayBuffer) with its own callback (BalancedReplayCallback), not "
+                "a mixing strategy: run it with `sb3-road train --mixing balanced-replay`."
+            )
         if strategy is None:
             raise ValueError(
                 f"The mixing spec {spec!r} is the Buffer baseline, a buffer mode: drop the callback and put "

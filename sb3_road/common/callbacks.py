@@ -10,15 +10,18 @@ off-policy ``collect_rollouts`` that is before the episode's ``dump_logs`` and b
 
 import json
 import os
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
+from sb3_road.common.balanced_replay import BalancedReplayBuffer, DensityRatioEstimator
 from sb3_road.common.buffers import MixedReplayBuffer
 from sb3_road.mixing import PAPER_ARMS, UCB, MixingStrategy, TrainingProgress
 
-__all__ = ["MixingCallback", "ROADCallback"]
+__all__ = ["BalancedReplayCallback", "MixingCallback", "ROADCallback"]
 
 
 class MixingCallback(BaseCallback):
@@ -94,10 +97,11 @@ class MixingCallback(BaseCallback):
                 f"MixingCallback needs a model whose replay buffer is a MixedReplayBuffer, got {type(buffer).__name__}; "
                 "pass replay_buffer_class=MixedReplayBuffer, replay_buffer_kwargs=dict(dataset=...) to the algorithm"
             )
-        if buffer.mode == "buffer":
+        if buffer.mode != "mixed":
             raise ValueError(
-                "The replay buffer is in mode 'buffer' (the Buffer baseline), which ignores offline_fraction; "
-                "use mode='mixed' with a MixingCallback, or no callback for the Buffer baseline"
+                f"The replay buffer is in mode {buffer.mode!r} (the Buffer baseline, or Balanced Replay's priorities), "
+                "which ignores offline_fraction; use mode='mixed' with a MixingCallback, or no MixingCallback for "
+                "those baselines"
             )
         has_refs = bool(buffer.dataset.has_reference_scores)
         self.reward = self.requested_reward
@@ -267,3 +271,115 @@ class ROADCallback(MixingCallback):
         **kwargs: Any,
     ) -> None:
         super().__init__(UCB(arms=arms, c=c, bonus=bonus, seed=seed), **kwargs)
+
+
+class BalancedReplayCallback(BaseCallback):
+    """
+    Balanced Replay's update (Lee et al. 2022; shlee94/Off2OnRL): trains the density-ratio network and turns its
+    estimates into the priorities of a :class:`~sb3_road.common.balanced_replay.BalancedReplayBuffer`.
+
+    At every env step it takes the batches the algorithm drew since the last step (one per gradient step). For each
+    one it draws ``batch_size`` offline and ``batch_size`` online transitions uniformly, sets the drawn batch's
+    priorities to ``w^(1/T) / mean(w_off^(1/T))`` (clipped to [1e-3, 1e3]) with the network as it is, then takes one
+    gradient step of the network on the uniform samples. The reference code does the same within its training step;
+    here the priorities of the last gradient step of an env step are written at the next env step, before the next
+    batch is drawn.
+
+    Logged (averaged between two log dumps): ``br/offline_fraction`` (the offline share of the drawn batches, to set
+    beside ROAD's ``road/mixing_ratio``), ``br/weight_loss``, ``br/w_offline``, ``br/w_online`` and
+    ``br/online_priority_share`` (the probability that a draw is online).
+
+    :param temperature: ``T`` of the priorities (paper: 5)
+    :param learning_rate: the network's learning rate (paper: 3e-4)
+    :param batch_size: offline and online samples per network update (paper: 256 of each)
+    :param net_arch: the network's hidden layers (paper: 256, 256)
+    :param verbose: verbosity
+    """
+
+    def __init__(
+        self,
+        temperature: float = 5.0,
+        learning_rate: float = 3e-4,
+        batch_size: int = 256,
+        net_arch: Sequence[int] = (256, 256),
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose)
+        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+            raise ValueError(f"`batch_size` must be a positive integer, got {batch_size!r}")
+        if not float(temperature) > 0:
+            raise ValueError(f"`temperature` must be positive, got {temperature!r}")
+        self.temperature = float(temperature)
+        self.learning_rate = float(learning_rate)
+        self.batch_size = int(batch_size)
+        self.net_arch = tuple(int(width) for width in net_arch)
+        self.estimator: DensityRatioEstimator | None = None
+        self._pending_state: dict[str, Any] | None = None
+
+    def _init_callback(self) -> None:
+        buffer = getattr(self.model, "replay_buffer", None)
+        if not isinstance(buffer, BalancedReplayBuffer):
+            raise ValueError(
+                f"BalancedReplayCallback needs a BalancedReplayBuffer, got {type(buffer).__name__}; pass "
+                "replay_buffer_class=BalancedReplayBuffer, replay_buffer_kwargs=dict(dataset=...) to the algorithm"
+            )
+        self._buffer = buffer
+        if self.estimator is None:
+            input_dim = int(np.prod(buffer.obs_shape)) + int(buffer.action_dim)
+            self.estimator = DensityRatioEstimator(
+                input_dim, self.net_arch, self.learning_rate, self.temperature, device=self.model.device
+            )
+            if self._pending_state is not None:
+                self.estimator.load_state_dict_with_optimizer(self._pending_state)
+                self._pending_state = None
+        buffer.pop_sampled()  # batches of an earlier learn() (or of pre-training) are not this run's
+
+    def _on_step(self) -> bool:
+        self._update()
+        return True
+
+    def _on_training_end(self) -> None:
+        self._update()
+
+    def _update(self) -> None:
+        batches = self._buffer.pop_sampled()
+        if not batches:
+            return
+        assert self.estimator is not None
+        venv = getattr(self.model, "_vec_normalize_env", None)
+        for leaves, offline_fraction in batches:
+            offline = self._buffer.state_actions(self._buffer.uniform_leaves(self.batch_size, "offline"), venv)
+            online = self._buffer.state_actions(self._buffer.uniform_leaves(self.batch_size, "online"), venv)
+            priorities, stats = self.estimator.update(offline, online, self._buffer.state_actions(leaves, venv))
+            assert priorities is not None
+            self._buffer.update_priorities(leaves, priorities)
+            self.logger.record_mean("br/offline_fraction", offline_fraction)
+            self.logger.record_mean("br/weight_loss", stats["loss"])
+            self.logger.record_mean("br/w_offline", stats["w_offline"])
+            self.logger.record_mean("br/w_online", stats["w_online"])
+        self.logger.record("br/online_priority_share", self._buffer.online_share_of_priorities())
+
+    # --- state ---------------------------------------------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, Any]:
+        """:return: the network's and its optimizer's state (None entries before the first ``learn()``)"""
+        if self.estimator is None:
+            return {"estimator": self._pending_state}
+        return {"estimator": self.estimator.state_dict_with_optimizer()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """:param state: what :meth:`state_dict` returned; applied now, or when ``learn()`` builds the network"""
+        if state.get("estimator") is None:
+            return
+        if self.estimator is None:
+            self._pending_state = state["estimator"]
+        else:
+            self.estimator.load_state_dict_with_optimizer(state["estimator"])
+
+    def save_state(self, path: str | os.PathLike) -> None:
+        """:param path: a file for :meth:`state_dict` (``torch.save``)"""
+        th.save(self.state_dict(), path)
+
+    def load_state(self, path: str | os.PathLike) -> None:
+        """:param path: a file written by :meth:`save_state`"""
+        self.load_state_dict(th.load(path, map_location="cpu", weights_only=True))
