@@ -701,6 +701,7 @@ def _parse_balanced_replay(spec: str, fields: list[str]) -> BalancedReplaySettin
         kwargs[arg] = _convert(arg, text)
     return BalancedReplaySettings(**kwargs)
 
+
 # the argument a bare value sets in a spec such as "fixed:0.3"
 _POSITIONAL: dict[type[MixingStrategy], str] = {
     Fixed: "m",
