@@ -1,3 +1,4 @@
+import collections
 import math
 import warnings
 from typing import Any, ClassVar, TypeVar
@@ -12,6 +13,7 @@ from stable_baselines3.sac import SAC
 
 from sb3_road.common.allocator import keep_freed_memory
 from sb3_road.common.buffers import MixedReplayBuffer
+from sb3_road.common.policy_expansion import PolicyExpansion
 from sb3_road.common.precision import resolve_precision
 from sb3_road.cql.policies import CQLActor, CQLPolicy, MlpPolicy
 
@@ -70,6 +72,10 @@ class CQL(SAC):
         ``learn(n)`` (rl-zoo3's) does pre-training then fine-tuning
     :param precision: ``"auto"`` (bf16 critic where the hardware has native bf16), ``"fp32"`` or ``"bf16"``;
         master weights, the output layer and all losses stay fp32
+    :param policy_expansion: PEX (Zhang et al. 2023, :class:`~sb3_road.common.policy_expansion.PolicyExpansion`):
+        when online learning starts, freeze the pre-trained policy, add a new one (freshly initialised) that the
+        actor loss trains, and act with the two composed by the critic's Q-values
+    :param pex_inv_temperature: inverse temperature of PEX's choice between the two policies' actions (paper: 10)
     :param stats_window_size: window size for the rollout logging
     :param tensorboard_log: the log location for tensorboard
     :param policy_kwargs: keyword arguments of the policy (``net_arch``, ``orthogonal_init``, ``log_std_bounds``, ...)
@@ -117,6 +123,8 @@ class CQL(SAC):
         reward_bias: float = 0.0,
         offline_steps: int = 0,
         precision: str = "auto",
+        policy_expansion: bool = False,
+        pex_inv_temperature: float = 10.0,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -133,6 +141,8 @@ class CQL(SAC):
             raise ValueError(f"cql_clip_diff_min ({cql_clip_diff_min}) exceeds cql_clip_diff_max ({cql_clip_diff_max}).")
         if offline_steps < 0:
             raise ValueError(f"offline_steps must be >= 0, got {offline_steps}.")
+        if not pex_inv_temperature >= 0:
+            raise ValueError(f"pex_inv_temperature must be >= 0, got {pex_inv_temperature}.")
         super().__init__(
             policy,
             env,
@@ -174,6 +184,8 @@ class CQL(SAC):
         self.reward_bias = reward_bias
         self.offline_steps = offline_steps
         self.precision = precision
+        self.policy_expansion = bool(policy_expansion)
+        self.pex_inv_temperature = float(pex_inv_temperature)
         self.log_alpha_prime: th.Tensor | None = None
         self.alpha_prime_optimizer: th.optim.Adam | None = None
         self._n_offline_updates = 0
@@ -209,6 +221,16 @@ class CQL(SAC):
             keep_freed_memory()
         self.critic.use_bf16 = use_bf16
         self.critic_target.use_bf16 = use_bf16
+        if self.policy_expansion:
+            # built now, so that its weights are part of the policy's state (saved, and loaded before learn())
+            self.policy.expansion = PolicyExpansion(self.policy.make_actor(), self.pex_inv_temperature)
+
+    def _expand_policy(self) -> None:
+        """PEX, once, when online learning starts: freeze the pre-trained policy and start a new one."""
+        assert self.policy.expansion is not None
+        self.policy.expansion.expand(self.actor, self.policy.make_actor())
+        # the Adam moments were the offline policy's
+        self.actor.optimizer.state = collections.defaultdict(dict)
 
     def _update_learning_rates(self) -> None:
         progress = self._current_progress_remaining
@@ -453,6 +475,8 @@ class CQL(SAC):
     ) -> SelfCQL:
         if self._n_offline_updates < self.offline_steps:
             self.pretrain(self.offline_steps - self._n_offline_updates, progress_bar=progress_bar)
+        if self.policy.expansion is not None and not self.policy.expansion.is_expanded:
+            self._expand_policy()
         return super().learn(
             total_timesteps=total_timesteps,
             callback=callback,
@@ -461,6 +485,13 @@ class CQL(SAC):
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
+
+    def _on_step(self) -> None:
+        super()._on_step()
+        if self.policy.expansion is not None:
+            share = self.policy.expansion.pop_new_policy_share()
+            if share is not None:
+                self.logger.record_mean("pex/new_policy_share", share)
 
     # ------------------------------------------------------------------ saving
     def _excluded_save_params(self) -> list[str]:

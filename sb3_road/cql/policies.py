@@ -15,6 +15,8 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.sac.policies import Actor, SACPolicy
 from torch import nn
 
+from sb3_road.common.policy_expansion import PolicyExpansion
+
 LOG_2 = math.log(2.0)
 
 
@@ -530,6 +532,8 @@ class CQLPolicy(SACPolicy):
             n_critics=n_critics,
             share_features_extractor=share_features_extractor,
         )
+        #: PEX's policy set (set by CQL with ``policy_expansion=True``); None: the actor alone acts
+        self.expansion: PolicyExpansion | None = None
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -547,6 +551,15 @@ class CQLPolicy(SACPolicy):
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> EnsembleCritic:  # type: ignore[override]
         critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
         return EnsembleCritic(**critic_kwargs, orthogonal_init=self.orthogonal_init).to(self.device)
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        if self.expansion is not None and self.expansion.is_expanded:
+            # PEX: the offline and the new policy both propose, the critic's Q-values choose
+            return self.expansion.act(observation, self.actor, self._min_q_values, deterministic)
+        return self.actor(observation, deterministic)
+
+    def _min_q_values(self, observation: PyTorchObs, actions: th.Tensor) -> th.Tensor:
+        return self.critic.q_values(observation, actions).min(dim=0).values
 
 
 MlpPolicy = CQLPolicy

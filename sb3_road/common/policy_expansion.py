@@ -1,0 +1,118 @@
+"""
+Policy expansion (PEX): the composite of a frozen offline policy and a new online policy, and its choice rule.
+
+Paper: "Policy Expansion for Bridging Offline-to-Online Reinforcement Learning", Zhang et al. 2023,
+https://arxiv.org/abs/2302.00935. Reference implementation: Haichao-Zhang/PEX (``pex/algorithms/pex.py``), on IQL.
+The ROAD paper combines it with CQL and ROAD in Appendix G.
+"""
+
+from collections.abc import Callable
+
+import torch as th
+from torch import nn
+
+__all__ = ["PolicyExpansion"]
+
+#: ``q_function(observations (B, ...), actions (B, 2, A)) -> (B, 2)``: the critic's value of both proposals
+QFunction = Callable[[th.Tensor, th.Tensor], th.Tensor]
+
+
+class PolicyExpansion(nn.Module):
+    """
+    The policy set of PEX: the offline policy, frozen after pre-training, and the new policy that learns online.
+
+    At :meth:`expand` the trained actor's weights move into :attr:`offline_actor` (frozen: no gradient, no optimizer)
+    and the actor itself is re-initialised, so that the new policy starts afresh, as in the reference code (it loads
+    the offline policy from a checkpoint and builds a new one). Then, at every environment step (:meth:`act`):
+
+    1. both policies propose an action: the offline policy its deterministic one (as the reference code's
+       ``policy_offline.act(deterministic=True)``), the new policy a sample (its mean when evaluating);
+    2. the critic scores both, ``Q(s, a) = min_i Q_i(s, a)`` (the reference's ``critic.min``);
+    3. the new policy's action is taken with probability ``softmax(inv_temperature * [Q(s, a_off), Q(s, a_new)])[1]``
+       when acting to learn, and when its Q-value is the larger one when evaluating (greedy in the choice; the
+       reference keeps a 10% chance of a sampled choice there).
+
+    How it trains (set in :class:`~sb3_road.cql.CQL` with ``policy_expansion=True``): the new policy is the
+    algorithm's actor and is trained by the backbone's own actor loss (CQL / Cal-QL: SAC's
+    ``alpha * log pi - Q``), and the critic is trained, as always, on the replay buffer, whose online part is what
+    the composite policy did. Where this departs from the IQL-based original: IQL's critic bootstraps from a state
+    value ``V(s')`` fitted by expectile regression, so its target needs no policy; a SAC-style backup needs an
+    ``a' ~ pi(s')``, and here that is the new policy's (so are the CQL regulariser's policy samples). The offline
+    policy therefore enters the critic's training only through the data it helped collect. The reference also
+    trains the new policy by advantage-weighted regression towards the composite's actions; here it follows the
+    critic's gradient, as SAC does.
+
+    :param offline_actor: an actor of the same architecture as the learning one; it receives the offline policy's
+        weights at :meth:`expand`
+    :param inv_temperature: inverse temperature of the choice (paper: 10)
+    """
+
+    def __init__(self, offline_actor: nn.Module, inv_temperature: float = 10.0) -> None:
+        super().__init__()
+        inv_temperature = float(inv_temperature)
+        if not inv_temperature >= 0.0:
+            raise ValueError(f"pex_inv_temperature must be >= 0, got {inv_temperature}.")
+        self.offline_actor = offline_actor
+        self.offline_actor.requires_grad_(False)
+        self.inv_temperature = inv_temperature
+        # saved with the policy, so that a loaded model does not expand a second time
+        self.register_buffer("expanded", th.zeros((), dtype=th.bool))
+        #: choices made while acting to learn since the last :meth:`pop_new_policy_share`
+        self.n_choices = 0
+        self.n_new_choices = 0
+
+    @property
+    def is_expanded(self) -> bool:
+        """Whether the offline policy has been frozen and the new policy added."""
+        return bool(self.expanded)
+
+    @th.no_grad()
+    def expand(self, actor: nn.Module, fresh_actor: nn.Module) -> None:
+        """
+        Freeze the offline policy and start the new one.
+
+        :param actor: the learning actor, trained offline so far; it becomes the new policy
+        :param fresh_actor: a newly initialised actor of the same architecture, whose weights the new policy takes
+        """
+        if self.is_expanded:
+            raise ValueError("The policy set is already expanded; PEX freezes the offline policy once.")
+        self.offline_actor.load_state_dict(actor.state_dict())
+        actor.load_state_dict(fresh_actor.state_dict())
+        self.expanded.fill_(True)
+
+    def choice_probabilities(self, q_values: th.Tensor) -> th.Tensor:
+        """
+        :param q_values: ``[Q(s, a_offline), Q(s, a_new)]``, shape (B, 2)
+        :return: the probabilities of taking each action, ``softmax(inv_temperature * q_values)``, shape (B, 2)
+        """
+        return th.softmax(self.inv_temperature * q_values, dim=-1)
+
+    @th.no_grad()
+    def act(self, observations: th.Tensor, actor: nn.Module, q_function: QFunction, deterministic: bool) -> th.Tensor:
+        """
+        The composite policy's action.
+
+        :param observations: a batch of observations
+        :param actor: the new policy (``actor(obs, deterministic)`` returns actions)
+        :param q_function: the critic, as ``q_function(obs, actions (B, 2, A)) -> (B, 2)``
+        :param deterministic: evaluate (the new policy's mean, greedy choice) instead of acting to learn
+        :return: the chosen actions, shape (B, A)
+        """
+        offline_actions = self.offline_actor(observations, deterministic=True)
+        new_actions = actor(observations, deterministic=deterministic)
+        q_values = q_function(observations, th.stack([offline_actions, new_actions], dim=1)).float()
+        if deterministic:
+            take_new = q_values[:, 1] > q_values[:, 0]
+        else:
+            take_new = th.bernoulli(self.choice_probabilities(q_values)[:, 1]).bool()
+            self.n_choices += int(take_new.numel())
+            self.n_new_choices += int(take_new.sum())
+        return th.where(take_new.unsqueeze(1), new_actions, offline_actions)
+
+    def pop_new_policy_share(self) -> float | None:
+        """:return: the share of choices that took the new policy's action since the last call (None if none)"""
+        if self.n_choices == 0:
+            return None
+        share = self.n_new_choices / self.n_choices
+        self.n_choices = self.n_new_choices = 0
+        return share
