@@ -1,0 +1,170 @@
+"""
+Balanced Replay's extra cost per gradient step, against the plain mixed buffer, in one process.
+
+Two CQL models with the same networks (paper Table 1: policy 256-256, Q 256-256-256-256, batch 256) train on the
+same offline data of HalfCheetah's shape (17-dim observations, 6-dim actions, random values: the cost does not
+depend on them) and the same online data:
+
+- **mixed**: ``MixedReplayBuffer`` with ``offline_fraction=0.5``; one step is ``model.train(1, 256)``;
+- **balanced replay**: ``BalancedReplayBuffer``; one step is ``model.train(1, 256)`` (a draw through the sum-tree)
+  and then what ``BalancedReplayCallback`` does after it: 256 offline and 256 online uniform samples, the
+  density-ratio network's update (MLP 256-256) and the priorities of the drawn batch written into the tree.
+
+The variants are timed in interleaved blocks of ``--steps`` steps, ``--repeats`` times, and the median of the
+per-step times is reported, with the parts of Balanced Replay's step (the prioritized draw and the callback's
+update) timed separately in the same blocks. On a shared CPU the difference of two whole steps is noisier than the
+extra cost itself; the sum of the parts (callback + sum-tree draw - mixed draw) measures it directly.
+
+Usage: ``python benchmarks/balanced_replay_cost.py [--offline 1000000] [--online 100000] [--steps 10] [--repeats 5]``
+"""
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3.common.logger import configure
+
+from sb3_road import CQL, OfflineDataset
+from sb3_road.common.balanced_replay import BalancedReplayBuffer
+from sb3_road.common.buffers import MixedReplayBuffer
+from sb3_road.common.callbacks import BalancedReplayCallback
+
+OBS_DIM, ACT_DIM = 17, 6
+
+
+class ShapeEnv(gym.Env):
+    """HalfCheetah's spaces; never stepped here."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32)
+
+    def reset(self, seed=None, options=None):
+        return np.zeros(OBS_DIM, np.float32), {}
+
+    def step(self, action):
+        return np.zeros(OBS_DIM, np.float32), 0.0, False, False, {}
+
+
+def random_dataset(n: int, rng: np.random.Generator) -> OfflineDataset:
+    return OfflineDataset.from_arrays(
+        observations=rng.standard_normal((n, OBS_DIM), dtype=np.float32),
+        actions=rng.uniform(-1, 1, (n, ACT_DIM)).astype(np.float32),
+        rewards=rng.standard_normal(n).astype(np.float32),
+        terminals=np.zeros(n, dtype=bool),
+        timeouts=(np.arange(n) % 1000) == 999,
+        next_observations=rng.standard_normal((n, OBS_DIM), dtype=np.float32),
+    )
+
+
+def make_model(buffer_class: type, dataset: OfflineDataset, online: int, rng: np.random.Generator) -> CQL:
+    kwargs = dict(dataset=dataset) if buffer_class is BalancedReplayBuffer else dict(dataset=dataset, offline_fraction=0.5)
+    model = CQL(
+        "MlpPolicy",
+        ShapeEnv(),
+        replay_buffer_class=buffer_class,
+        replay_buffer_kwargs=kwargs,
+        buffer_size=online,
+        batch_size=256,
+        seed=0,
+        precision="fp32",
+    )
+    model.set_logger(configure(None, []))
+    observations = rng.standard_normal((online, 1, OBS_DIM), dtype=np.float32)
+    actions = rng.uniform(-1, 1, (online, 1, ACT_DIM)).astype(np.float32)
+    for i in range(online):  # through add(), so that the tree gets each online transition's priority
+        model.replay_buffer.add(observations[i], observations[i], actions[i], np.zeros(1), np.zeros(1), [{}])
+    return model
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--offline", type=int, default=1_000_000, help="offline transitions (HalfCheetah D4RL: 1M)")
+    parser.add_argument("--online", type=int, default=100_000, help="online transitions stored")
+    parser.add_argument("--steps", type=int, default=10, help="gradient steps per timed block")
+    parser.add_argument("--repeats", type=int, default=5, help="blocks of each variant, interleaved")
+    parser.add_argument("--json", default=None, help="write the raw results here")
+    args = parser.parse_args()
+    th.set_num_threads(1)
+    rng = np.random.default_rng(0)
+    dataset = random_dataset(args.offline, rng)
+    mixed = make_model(MixedReplayBuffer, dataset, args.online, rng)
+    balanced = make_model(BalancedReplayBuffer, dataset, args.online, rng)
+    callback = BalancedReplayCallback()
+    callback.init_callback(balanced)
+    buffer = balanced.replay_buffer
+
+    def time_mixed() -> float:
+        start = time.perf_counter()
+        for _ in range(args.steps):
+            mixed.train(1, 256)
+        return (time.perf_counter() - start) / args.steps
+
+    def time_balanced() -> tuple[float, float]:
+        start, in_callback = time.perf_counter(), 0.0
+        for _ in range(args.steps):
+            balanced.train(1, 256)
+            before = time.perf_counter()
+            callback._update()
+            in_callback += time.perf_counter() - before
+        return (time.perf_counter() - start) / args.steps, in_callback / args.steps
+
+    def time_draws() -> tuple[float, float]:
+        start = time.perf_counter()
+        for _ in range(args.steps):
+            mixed.replay_buffer.sample(256)
+        plain = time.perf_counter() - start
+        start = time.perf_counter()
+        for _ in range(args.steps):
+            buffer.sample(256)
+        prioritized = time.perf_counter() - start
+        buffer.pop_sampled()
+        return plain / args.steps, prioritized / args.steps
+
+    time_mixed(), time_balanced()  # warm-up
+    results: dict[str, list[float]] = {key: [] for key in ("mixed", "balanced", "callback", "draw_mixed", "draw_balanced")}
+    for _ in range(args.repeats):
+        results["mixed"].append(time_mixed())
+        step, in_callback = time_balanced()
+        results["balanced"].append(step)
+        results["callback"].append(in_callback)
+        draw_mixed, draw_balanced = time_draws()
+        results["draw_mixed"].append(draw_mixed)
+        results["draw_balanced"].append(draw_balanced)
+    median = {key: statistics.median(values) for key, values in results.items()}
+    extra = median["balanced"] - median["mixed"]
+    print(f"offline {args.offline}, online {args.online}, {args.repeats} x {args.steps} steps, batch 256, 1 thread")
+    print(f"mixed buffer step            {median['mixed'] * 1e3:8.2f} ms")
+    print(
+        f"balanced replay step         {median['balanced'] * 1e3:8.2f} ms  (+{extra * 1e3:.2f} ms, +{extra / median['mixed']:.0%})"
+    )
+    print(f"  of which the callback      {median['callback'] * 1e3:8.2f} ms  (density-ratio update + priorities)")
+    print(f"draw of 256, mixed           {median['draw_mixed'] * 1e3:8.2f} ms")
+    print(f"draw of 256, sum-tree        {median['draw_balanced'] * 1e3:8.2f} ms")
+    parts = median["callback"] + median["draw_balanced"] - median["draw_mixed"]
+    print(f"extra from the parts         {parts * 1e3:8.2f} ms  (callback + sum-tree draw - mixed draw)")
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as file:
+            json.dump(
+                dict(
+                    args=vars(args),
+                    per_step_s=results,
+                    median_s=median,
+                    python=platform.python_version(),
+                    torch=th.__version__,
+                    processor=platform.processor() or platform.machine(),
+                    load_average=os.getloadavg(),
+                ),
+                file,
+                indent=1,
+            )
+
+
+if __name__ == "__main__":
+    main()
