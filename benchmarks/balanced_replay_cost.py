@@ -140,9 +140,8 @@ def main() -> None:
     extra = median["balanced"] - median["mixed"]
     print(f"offline {args.offline}, online {args.online}, {args.repeats} x {args.steps} steps, batch 256, 1 thread")
     print(f"mixed buffer step            {median['mixed'] * 1e3:8.2f} ms")
-    print(
-        f"balanced replay step         {median['balanced'] * 1e3:8.2f} ms  (+{extra * 1e3:.2f} ms, +{extra / median['mixed']:.0%})"
-    )
+    share = extra / median["mixed"]
+    print(f"balanced replay step         {median['balanced'] * 1e3:8.2f} ms  ({extra * 1e3:+.2f} ms, {share:+.1%})")
     print(f"  of which the callback      {median['callback'] * 1e3:8.2f} ms  (density-ratio update + priorities)")
     print(f"draw of 256, mixed           {median['draw_mixed'] * 1e3:8.2f} ms")
     print(f"draw of 256, sum-tree        {median['draw_balanced'] * 1e3:8.2f} ms")
