@@ -4,8 +4,9 @@ import os
 
 from sb3_road.calql import CalQL
 from sb3_road import mixing
+from sb3_road.common.balanced_replay import BalancedReplayBuffer
 from sb3_road.common.buffers import MixedReplayBuffer, MixedReplayBufferSamples
-from sb3_road.common.callbacks import MixingCallback, ROADCallback
+from sb3_road.common.callbacks import BalancedReplayCallback, MixingCallback, ROADCallback
 from sb3_road.common.datasets import OfflineDataset
 from sb3_road.cql import CQL
 
@@ -13,6 +14,8 @@ with open(os.path.join(os.path.dirname(__file__), "version.txt")) as file_handle
     __version__ = file_handler.read().strip()
 
 __all__ = [
+    "BalancedReplayBuffer",
+    "BalancedReplayCallback",
     "CQL",
     "CalQL",
     "MixedReplayBuffer",
