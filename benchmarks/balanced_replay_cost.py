@@ -6,9 +6,10 @@ same offline data of HalfCheetah's shape (17-dim observations, 6-dim actions, ra
 depend on them) and the same online data:
 
 - **mixed**: ``MixedReplayBuffer`` with ``offline_fraction=0.5``; one step is ``model.train(1, 256)``;
-- **balanced replay**: ``BalancedReplayBuffer``; one step is ``model.train(1, 256)`` (a draw through the sum-tree)
-  and then what ``BalancedReplayCallback`` does after it: 256 offline and 256 online uniform samples, the
-  density-ratio network's update (MLP 256-256) and the priorities of the drawn batch written into the tree.
+- **balanced replay**: ``BalancedReplayBuffer``; one step is ``model.train(1, 256)``, whose draw first runs what
+  ``BalancedReplayCallback`` hooks into the buffer (256 offline and 256 online uniform samples, the density-ratio
+  network's update, MLP 256-256, and the previous batch's priorities written into the tree) and then draws through
+  the sum-tree.
 
 The variants are timed in interleaved blocks of ``--steps`` steps, ``--repeats`` times, and the median of the
 per-step times is reported, with the parts of Balanced Replay's step (the prioritized draw and the callback's
@@ -98,6 +99,14 @@ def main() -> None:
     callback = BalancedReplayCallback()
     callback.init_callback(balanced)
     buffer = balanced.replay_buffer
+    in_callback = [0.0]
+
+    def timed_update() -> None:  # the hook the callback puts into the buffer, timed
+        before = time.perf_counter()
+        callback._update()
+        in_callback[0] += time.perf_counter() - before
+
+    buffer.before_sample = timed_update
 
     def time_mixed() -> float:
         start = time.perf_counter()
@@ -106,24 +115,24 @@ def main() -> None:
         return (time.perf_counter() - start) / args.steps
 
     def time_balanced() -> tuple[float, float]:
-        start, in_callback = time.perf_counter(), 0.0
+        in_callback[0] = 0.0
+        start = time.perf_counter()
         for _ in range(args.steps):
-            balanced.train(1, 256)
-            before = time.perf_counter()
-            callback._update()
-            in_callback += time.perf_counter() - before
-        return (time.perf_counter() - start) / args.steps, in_callback / args.steps
+            balanced.train(1, 256)  # rescores the previous batch and trains w (the hook), then draws and trains
+        return (time.perf_counter() - start) / args.steps, in_callback[0] / args.steps
 
     def time_draws() -> tuple[float, float]:
         start = time.perf_counter()
         for _ in range(args.steps):
             mixed.replay_buffer.sample(256)
         plain = time.perf_counter() - start
+        buffer.before_sample = None
         start = time.perf_counter()
         for _ in range(args.steps):
             buffer.sample(256)
         prioritized = time.perf_counter() - start
         buffer.pop_sampled()
+        buffer.before_sample = timed_update
         return plain / args.steps, prioritized / args.steps
 
     time_mixed(), time_balanced()  # warm-up

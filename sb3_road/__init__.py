@@ -14,9 +14,9 @@ with open(os.path.join(os.path.dirname(__file__), "version.txt")) as file_handle
     __version__ = file_handler.read().strip()
 
 __all__ = [
+    "CQL",
     "BalancedReplayBuffer",
     "BalancedReplayCallback",
-    "CQL",
     "CalQL",
     "MixedReplayBuffer",
     "MixedReplayBufferSamples",

@@ -182,11 +182,25 @@ def _model(dataset, **kwargs):
 
 
 def test_a_run_rescores_the_batches_and_logs_the_offline_fraction(tmp_path, point_dataset):
-    model = _model(point_dataset)
+    # several gradient steps per train() call: each one still draws with the priorities of the step before
+    model = _model(point_dataset, train_freq=(20, "step"), gradient_steps=20)
     model.set_logger(configure(str(tmp_path), ["csv"]))
     model.pretrain(5)
     callback = BalancedReplayCallback(batch_size=32, net_arch=(16, 16))
+    tree = model.replay_buffer.tree
+    draw, not_rescored_at_draw = tree.sample, []
+
+    def recording_draw(n, rng=None):
+        not_rescored_at_draw.append(len(model.replay_buffer._sampled))
+        return draw(n, rng)
+
+    tree.sample = recording_draw
     model.learn(60, callback=callback, log_interval=1)
+    assert model._n_updates - 5 == 60 and len(not_rescored_at_draw) == 60
+    assert set(not_rescored_at_draw) == {0}  # every earlier batch was rescored before the next draw
+    # one network step per gradient step: every batch was rescored, the last one when training ended
+    assert callback.estimator.optimizer.state_dict()["state"][0]["step"] == 60
+    assert model.replay_buffer.before_sample is None and model.replay_buffer.pop_sampled() == []
     buffer = model.replay_buffer
     online = buffer.tree.priorities[buffer.offline_size : buffer.offline_size + buffer.online_size]
     initial = [buffer.offline_size * 0.3 / (0.7 * n) for n in range(1, 61)]

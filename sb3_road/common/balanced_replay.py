@@ -8,7 +8,7 @@ sample in proportion to priorities (a sum-tree), :class:`DensityRatioEstimator` 
 priorities of the batches the algorithm sampled).
 """
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -132,7 +132,9 @@ class BalancedReplayBuffer(MixedReplayBuffer):
     Everything else (offline data held once, rewards and returns, ``VecNormalize``, ``offline_only()`` for
     pre-training, pickling the dataset as a reference) is :class:`MixedReplayBuffer`'s. ``offline_fraction`` is
     not used outside ``offline_only()``: the priorities decide the share. The leaf indices of each batch sampled
-    since the last :meth:`pop_sampled` are kept, with the batch's offline share, for the callback.
+    since the last :meth:`pop_sampled` are kept, with the batch's offline share, for the callback, and
+    :attr:`before_sample`, when set, is called before each draw by priority: the callback rescores the last batch
+    there, so that every gradient step draws with the priorities of the step before, whatever ``train_freq`` is.
 
     :param buffer_size: capacity of the online part
     :param observation_space: observation space (a flat Box)
@@ -183,6 +185,8 @@ class BalancedReplayBuffer(MixedReplayBuffer):
         self._sampled: list[tuple[np.ndarray, float]] = []
         #: the offline share of the last batch drawn by priority
         self.last_offline_fraction: float | None = None
+        #: called before each draw by priority (BalancedReplayCallback rescores the batches drawn before); not pickled
+        self.before_sample: Callable[[], None] | None = None
 
     # ------------------------------------------------------------------ the tree
     def set_dataset(self, dataset: Any) -> None:
@@ -252,6 +256,8 @@ class BalancedReplayBuffer(MixedReplayBuffer):
         """
         if self._offline_only or self.online_size == 0:
             return super().sample(batch_size, env)
+        if self.before_sample is not None:
+            self.before_sample()
         leaves = np.sort(self.tree.sample(batch_size))  # offline leaves come first, as in MixedReplayBuffer's batches
         n_offline = int(np.searchsorted(leaves, self.offline_size))
         if n_offline > 0 and not self._offline:
@@ -317,6 +323,7 @@ class BalancedReplayBuffer(MixedReplayBuffer):
         state["_priorities"] = self.tree.priorities.copy()
         state.pop("tree", None)
         state["_sampled"] = []
+        state["before_sample"] = None
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:

@@ -278,12 +278,13 @@ class BalancedReplayCallback(BaseCallback):
     Balanced Replay's update (Lee et al. 2022; shlee94/Off2OnRL): trains the density-ratio network and turns its
     estimates into the priorities of a :class:`~sb3_road.common.balanced_replay.BalancedReplayBuffer`.
 
-    At every env step it takes the batches the algorithm drew since the last step (one per gradient step). For each
-    one it draws ``batch_size`` offline and ``batch_size`` online transitions uniformly, sets the drawn batch's
-    priorities to ``w^(1/T) / mean(w_off^(1/T))`` (clipped to [1e-3, 1e3]) with the network as it is, then takes one
-    gradient step of the network on the uniform samples. The reference code does the same within its training step;
-    here the priorities of the last gradient step of an env step are written at the next env step, before the next
-    batch is drawn.
+    Before each draw by priority (the buffer's ``before_sample`` hook, so once per gradient step, whatever
+    ``train_freq`` and ``gradient_steps`` are) it takes the batch drawn before. It draws ``batch_size`` offline and
+    ``batch_size`` online transitions uniformly, sets the drawn batch's priorities to ``w^(1/T) / mean(w_off^(1/T))``
+    (clipped to [1e-3, 1e3]) with the network as it is, then takes one gradient step of the network on the uniform
+    samples. The reference code does the same within its training step, after the RL update; here it happens just
+    before the next batch is drawn, which gives the same sequence of draws and priorities. The last batch of a
+    ``learn()`` is rescored when training ends.
 
     Logged (averaged between two log dumps): ``br/offline_fraction`` (the offline share of the drawn batches, to set
     beside ROAD's ``road/mixing_ratio``), ``br/weight_loss``, ``br/w_offline``, ``br/w_online`` and
@@ -332,14 +333,15 @@ class BalancedReplayCallback(BaseCallback):
             if self._pending_state is not None:
                 self.estimator.load_state_dict_with_optimizer(self._pending_state)
                 self._pending_state = None
-        buffer.pop_sampled()  # batches of an earlier learn() (or of pre-training) are not this run's
+        buffer.pop_sampled()  # batches drawn outside this learn() are not rescored
+        buffer.before_sample = self._update
 
     def _on_step(self) -> bool:
-        self._update()
         return True
 
     def _on_training_end(self) -> None:
         self._update()
+        self._buffer.before_sample = None
 
     def _update(self) -> None:
         batches = self._buffer.pop_sampled()
