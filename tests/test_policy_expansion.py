@@ -99,7 +99,7 @@ def test_the_offline_policy_stays_frozen_and_the_new_one_learns(cls):
     assert not model.actor.optimizer.state
     model.learn(60)
     expansion = model.policy.expansion
-    assert expansion.is_expanded
+    assert model._pex_expanded and expansion is not None
     for name, value in expansion.offline_actor.state_dict().items():
         assert th.equal(value, pretrained[name]), name
     assert not any(parameter.requires_grad for parameter in expansion.offline_actor.parameters())
@@ -135,7 +135,7 @@ def test_save_load_keeps_the_expanded_policy_set(tmp_path):
     model.learn(30)
     model.save(tmp_path / "model.zip")
     loaded = CalQL.load(tmp_path / "model.zip", env=PointEnv())
-    assert loaded.policy_expansion and loaded.policy.expansion.is_expanded
+    assert loaded.policy_expansion and loaded._pex_expanded and loaded.policy.expansion is not None
     assert loaded.policy.expansion.inv_temperature == 3.0
     for name, value in model.policy.expansion.offline_actor.state_dict().items():
         assert th.equal(loaded.policy.expansion.offline_actor.state_dict()[name], value), name
@@ -171,4 +171,23 @@ def test_train_with_pex_and_road_through_the_cli(tmp_path, npz_dataset, capsys):
     assert any(row.get("road/mixing_ratio") for row in rows)
     assert os.path.isfile(out / "mixing_history.csv")
     loaded = CQL.load(out / "model.zip", env=PointEnv())
-    assert loaded.policy.expansion.is_expanded
+    assert loaded._pex_expanded and loaded.policy.expansion is not None
+
+
+def test_pex_fine_tunes_from_a_pre_training_run_without_it(tmp_path, npz_dataset):
+    """The study pre-trains once per task and seed; PEX adds its policy set only when online learning starts."""
+    common = [
+        "train", "--env", POINT_ENV_ID, "--dataset", npz_dataset, "--algo", "cql", "--offline-steps", "10",
+        "--eval-every", "40", "--eval-episodes", "1", "--seed", "0", "--no-progress", "-p", "batch_size=16",
+        "-p", "cql_n_actions=2", "-p", "policy_kwargs={net_arch: [16, 16]}",
+    ]  # fmt: skip
+    assert main([*common, "--online-steps", "0", "--out", str(tmp_path / "pre")]) == 0
+    pre = CQL.load(tmp_path / "pre" / "model.zip", env=PointEnv())
+    assert pre.policy.expansion is None
+    out = tmp_path / "pex"
+    args = [*common, "--online-steps", "40", "--pretrained", str(tmp_path / "pre"), "-p", "policy_expansion=true"]
+    assert main([*args, "--mixing", "fixed:0.1", "--out", str(out)]) == 0
+    loaded = CQL.load(out / "model.zip", env=PointEnv())
+    # the frozen offline policy is the pre-trained actor
+    for name, value in pre.actor.state_dict().items():
+        assert th.equal(loaded.policy.expansion.offline_actor.state_dict()[name], value), name

@@ -21,9 +21,10 @@ class PolicyExpansion(nn.Module):
     """
     The policy set of PEX: the offline policy, frozen after pre-training, and the new policy that learns online.
 
-    At :meth:`expand` the trained actor's weights move into :attr:`offline_actor` (frozen: no gradient, no optimizer)
-    and the actor itself is re-initialised, so that the new policy starts afresh, as in the reference code (it loads
-    the offline policy from a checkpoint and builds a new one). Then, at every environment step (:meth:`act`):
+    It exists from the expansion on (:meth:`expand`): the trained actor's weights move into :attr:`offline_actor`
+    (frozen: no gradient, no optimizer) and the actor itself is re-initialised, so that the new policy starts afresh,
+    as in the reference code (it loads the offline policy from a checkpoint and builds a new one). Then, at every
+    environment step (:meth:`act`):
 
     1. both policies propose an action: the offline policy its deterministic one (as the reference code's
        ``policy_offline.act(deterministic=True)``), the new policy a sample (its mean when evaluating);
@@ -42,8 +43,8 @@ class PolicyExpansion(nn.Module):
     trains the new policy by advantage-weighted regression towards the composite's actions; here it follows the
     critic's gradient, as SAC does.
 
-    :param offline_actor: an actor of the same architecture as the learning one; it receives the offline policy's
-        weights at :meth:`expand`
+    :param offline_actor: an actor of the same architecture as the learning one; it holds the offline policy's
+        weights from :meth:`expand` on (or from the loaded parameters of a saved model)
     :param inv_temperature: inverse temperature of the choice (paper: 10)
     """
 
@@ -55,16 +56,9 @@ class PolicyExpansion(nn.Module):
         self.offline_actor = offline_actor
         self.offline_actor.requires_grad_(False)
         self.inv_temperature = inv_temperature
-        # saved with the policy, so that a loaded model does not expand a second time
-        self.register_buffer("expanded", th.zeros((), dtype=th.bool))
         #: choices made while acting to learn since the last :meth:`pop_new_policy_share`
         self.n_choices = 0
         self.n_new_choices = 0
-
-    @property
-    def is_expanded(self) -> bool:
-        """Whether the offline policy has been frozen and the new policy added."""
-        return bool(self.expanded)
 
     @th.no_grad()
     def expand(self, actor: nn.Module, fresh_actor: nn.Module) -> None:
@@ -74,11 +68,8 @@ class PolicyExpansion(nn.Module):
         :param actor: the learning actor, trained offline so far; it becomes the new policy
         :param fresh_actor: a newly initialised actor of the same architecture, whose weights the new policy takes
         """
-        if self.is_expanded:
-            raise ValueError("The policy set is already expanded; PEX freezes the offline policy once.")
         self.offline_actor.load_state_dict(actor.state_dict())
         actor.load_state_dict(fresh_actor.state_dict())
-        self.expanded.fill_(True)
 
     def choice_probabilities(self, q_values: th.Tensor) -> th.Tensor:
         """

@@ -188,6 +188,7 @@ class CQL(SAC):
         self.precision = precision
         self.policy_expansion = bool(policy_expansion)
         self.pex_inv_temperature = float(pex_inv_temperature)
+        self._pex_expanded = False
         self.log_alpha_prime: th.Tensor | None = None
         self.alpha_prime_optimizer: th.optim.Adam | None = None
         self._n_offline_updates = 0
@@ -223,14 +224,21 @@ class CQL(SAC):
             keep_freed_memory()
         self.critic.use_bf16 = use_bf16
         self.critic_target.use_bf16 = use_bf16
-        if self.policy_expansion:
-            # built now, so that its weights are part of the policy's state (saved, and loaded before learn())
+        if self.policy_expansion and self._pex_expanded:
+            # a saved model that had expanded: the frozen offline policy's weights are among the loaded parameters
             self.policy.expansion = PolicyExpansion(self.policy.make_actor(), self.pex_inv_temperature)
 
     def _expand_policy(self) -> None:
-        """PEX, once, when online learning starts: freeze the pre-trained policy and start a new one."""
-        assert self.policy.expansion is not None
-        self.policy.expansion.expand(self.actor, self.policy.make_actor())
+        """
+        PEX, once, when online learning starts: freeze the pre-trained policy and start a new one. Until then the
+        policy has no expansion, so a model pre-trained with or without ``policy_expansion`` has the same parameters.
+        """
+        if self._pex_expanded:
+            raise ValueError("The policy set is already expanded; PEX freezes the offline policy once.")
+        expansion = PolicyExpansion(self.policy.make_actor(), self.pex_inv_temperature)
+        expansion.expand(self.actor, self.policy.make_actor())
+        self.policy.expansion = expansion
+        self._pex_expanded = True
         # the Adam moments were the offline policy's
         self.actor.optimizer.state = collections.defaultdict(dict)
 
@@ -477,7 +485,7 @@ class CQL(SAC):
     ) -> SelfCQL:
         if self._n_offline_updates < self.offline_steps:
             self.pretrain(self.offline_steps - self._n_offline_updates, progress_bar=progress_bar)
-        if self.policy.expansion is not None and not self.policy.expansion.is_expanded:
+        if self.policy_expansion and not self._pex_expanded:
             self._expand_policy()
         return super().learn(
             total_timesteps=total_timesteps,

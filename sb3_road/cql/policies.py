@@ -542,7 +542,7 @@ class CQLPolicy(SACPolicy):
             n_critics=n_critics,
             share_features_extractor=share_features_extractor,
         )
-        #: PEX's policy set (set by CQL with ``policy_expansion=True``); None: the actor alone acts
+        #: PEX's policy set (set by CQL with ``policy_expansion=True`` when online learning starts); None: the actor acts
         self.expansion: PolicyExpansion | None = None
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -568,7 +568,7 @@ class CQLPolicy(SACPolicy):
         return EnsembleCritic(**critic_kwargs, orthogonal_init=self.orthogonal_init).to(self.device)
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
-        if self.expansion is not None and self.expansion.is_expanded:
+        if self.expansion is not None:
             # PEX: the offline and the new policy both propose, the critic's Q-values choose
             return self.expansion.act(observation, self.actor, self._min_q_values, deterministic)
         return self.actor(observation, deterministic)
