@@ -99,12 +99,12 @@ def main() -> None:
     callback = BalancedReplayCallback()
     callback.init_callback(balanced)
     buffer = balanced.replay_buffer
-    in_callback = [0.0]
+    hook_time = [0.0]
 
     def timed_update() -> None:  # the hook the callback puts into the buffer, timed
         before = time.perf_counter()
         callback._update()
-        in_callback[0] += time.perf_counter() - before
+        hook_time[0] += time.perf_counter() - before
 
     buffer.before_sample = timed_update
 
@@ -115,11 +115,11 @@ def main() -> None:
         return (time.perf_counter() - start) / args.steps
 
     def time_balanced() -> tuple[float, float]:
-        in_callback[0] = 0.0
+        hook_time[0] = 0.0
         start = time.perf_counter()
         for _ in range(args.steps):
             balanced.train(1, 256)  # rescores the previous batch and trains w (the hook), then draws and trains
-        return (time.perf_counter() - start) / args.steps, in_callback[0] / args.steps
+        return (time.perf_counter() - start) / args.steps, hook_time[0] / args.steps
 
     def time_draws() -> tuple[float, float]:
         start = time.perf_counter()
