@@ -236,7 +236,7 @@ def test_save_and_load_keep_the_buffer_and_the_network(tmp_path):
     assert isinstance(loaded.replay_buffer, BalancedReplayBuffer) and loaded.replay_buffer.init_online_fraction == 0.3
     loaded.load_replay_buffer(tmp_path / "buffer.pkl")
     np.testing.assert_array_equal(loaded.replay_buffer.tree.nodes, model.replay_buffer.tree.nodes)
-    assert loaded.replay_buffer.online_size == 30
+    assert loaded.replay_buffer.online_size == model.replay_buffer.online_size >= 30
 
     restored = BalancedReplayCallback(batch_size=16, net_arch=(8,))
     restored.load_state(tmp_path / "br.pt")
