@@ -110,6 +110,19 @@ def test_a_ring_buffer_slot_that_is_overwritten_takes_the_new_priority(point_dat
     assert buffer.online_size == 5
 
 
+def test_a_new_dataset_keeps_the_online_priorities(point_dataset):
+    buffer = BalancedReplayBuffer(20, OBS, ACT, device="cpu", dataset=point_dataset)
+    _add_online(buffer, 5, np.random.default_rng(0))
+    buffer.update_priorities(buffer.offline_size + np.arange(5), np.arange(1.0, 6.0))
+    buffer.set_dataset(make_point_dataset(n_episodes=5, seed=1))
+    assert buffer.offline_size < len(point_dataset)
+    np.testing.assert_array_equal(buffer.tree.priorities[: buffer.offline_size], 1.0)
+    np.testing.assert_array_equal(buffer.tree.priorities[buffer.offline_size :][:6], [1, 2, 3, 4, 5, 0])
+    assert buffer.tree.total == pytest.approx(buffer.offline_size + 15)
+    buffer.reset()
+    assert buffer.tree.total == buffer.offline_size and buffer.online_size == 0
+
+
 def test_bad_buffer_settings_are_named(point_dataset):
     with pytest.raises(ValueError, match="init_online_fraction"):
         BalancedReplayBuffer(10, OBS, ACT, dataset=point_dataset, init_online_fraction=1.0)

@@ -194,22 +194,28 @@ class BalancedReplayBuffer(MixedReplayBuffer):
         # batches are gathered on the host (the tree lives there): no second copy of the dataset on the device
         self._offline_on_device = None
         self._reset_tree()
+        self._sampled = []  # their leaf indices were those of the old offline part
 
     def _set_dataset(self, dataset: Any) -> None:
         super()._set_dataset(dataset)
         if not self._offline:  # a missing dataset: an empty offline part
             self._reset_tree()
 
-    def _reset_tree(self) -> None:
-        self.tree = SumTree(self.offline_size + self.buffer_size * self.n_envs)
-        priorities = np.zeros(self.tree.n_leaves)
+    def _reset_tree(self, keep_online: bool = True) -> None:
+        """Offline leaves at priority 1; the online leaves keep their priorities (0 in a new buffer)."""
+        online_leaves = self.buffer_size * self.n_envs
+        old = getattr(self, "tree", None)
+        priorities = np.zeros(self.offline_size + online_leaves)
         priorities[: self.offline_size] = 1.0
+        if keep_online and old is not None:
+            priorities[self.offline_size :] = old.priorities[-online_leaves:]
+        self.tree = SumTree(len(priorities))
         self.tree.set_all(priorities)
 
     def reset(self) -> None:
         super().reset()
         if hasattr(self, "tree"):
-            self._reset_tree()
+            self._reset_tree(keep_online=False)
 
     @property
     def online_size(self) -> int:
@@ -328,12 +334,13 @@ class BalancedReplayBuffer(MixedReplayBuffer):
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         priorities = state.pop("_priorities")
-        super().__setstate__(state)  # rebuilds the offline part (and a fresh tree) from the dataset's source
+        super().__setstate__(state)  # rebuilds the offline part (and a tree) from the dataset's source
         if len(priorities) == self.tree.n_leaves:
             self.tree.set_all(priorities)
-        else:  # the offline part could not be restored: keep the online priorities after an empty offline part
-            self.tree.priorities[self.offline_size :] = priorities[-self.buffer_size * self.n_envs :]
-            self.tree.set_all(self.tree.priorities.copy())
+        else:  # the offline part could not be restored: the online priorities after an empty offline part
+            restored = self.tree.priorities.copy()
+            restored[self.offline_size :] = priorities[-self.buffer_size * self.n_envs :]
+            self.tree.set_all(restored)
 
 
 class DensityRatioEstimator(nn.Module):
