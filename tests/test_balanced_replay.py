@@ -62,18 +62,26 @@ def test_sum_tree_updates_agree_with_a_rebuild():
 
 
 # ---------------------------------------------------------------------------------------------- the buffer
-@pytest.mark.parametrize("fraction", [0.2, 0.5])
-def test_the_online_share_starts_near_init_online_fraction(point_dataset, fraction):
+@pytest.mark.parametrize("fraction,first_batch_after", [(0.2, 1), (0.5, 1), (0.5, 50)])
+def test_the_online_share_starts_near_init_online_fraction(point_dataset, fraction, first_batch_after):
     buffer = BalancedReplayBuffer(100, OBS, ACT, device="cpu", dataset=point_dataset, init_online_fraction=fraction)
     assert buffer.online_share_of_priorities() == 0.0
-    _add_online(buffer, 1, np.random.default_rng(0))
-    # M * f / ((1 - f) * N) with N = 1: the online part holds exactly the share f of the priorities
+    # one transition (a step-based loop) or a whole episode (the Cal-QL authors' loop) before the first batch
+    _add_online(buffer, first_batch_after, np.random.default_rng(0))
+    # M * f / ((1 - f) * N) on each of the N unscored transitions: the online part holds exactly the share f
     assert buffer.online_share_of_priorities() == pytest.approx(fraction)
     np.random.seed(0)
     shares = [1.0 - buffer.sample(256).is_offline.float().mean().item() for _ in range(40)]
     standard_error = np.sqrt(fraction * (1 - fraction) / (256 * 40))
     assert abs(np.mean(shares) - fraction) < 4 * standard_error
     assert len(buffer.pop_sampled()) == 40 and buffer.pop_sampled() == []
+    # scored transitions keep their priority; the unscored ones follow N
+    first = buffer.offline_size
+    buffer.update_priorities(np.array([first]), np.array([7.0]))
+    _add_online(buffer, 10, np.random.default_rng(1))
+    priorities = buffer.tree.priorities[first : first + buffer.online_size]
+    assert priorities[0] == 7.0
+    np.testing.assert_allclose(priorities[1:], buffer.new_online_priority())
 
 
 def test_batches_draw_the_prioritised_rows(point_dataset):

@@ -122,12 +122,13 @@ class BalancedReplayBuffer(MixedReplayBuffer):
     Appendix F.
 
     The tree has one leaf per offline transition (priority 1 at the start) and one per online slot of SB3's ring
-    buffer (``buffer_size * n_envs``, priority 0 until filled). A new online transition gets the priority
-    ``M * f / ((1 - f) * N)``, with ``M`` the number of offline transitions, ``N`` the number of online transitions
-    stored (this one included) and ``f = init_online_fraction``: when the online part has all the same priority,
-    that is the priority at which it holds the share ``f`` of the total, so the first online batches are about
-    ``f`` online. Afterwards the priorities of sampled transitions are rewritten from the density ratio
-    (:meth:`update_priorities`, called by :class:`~sb3_road.common.callbacks.BalancedReplayCallback`).
+    buffer (``buffer_size * n_envs``, priority 0 until filled). Until the density ratio scores it, an online
+    transition has the priority ``M * f / ((1 - f) * N)``, with ``M`` the number of offline transitions, ``N`` the
+    number of online transitions stored and ``f = init_online_fraction``; each new transition sets it, for the new
+    ``N``, on all the unscored ones. So while none is scored the online part holds exactly the share ``f`` of the
+    total, however many transitions come before the first gradient step (one, or a whole episode). Once drawn, a
+    transition's priority is rewritten from the density ratio (:meth:`update_priorities`, called by
+    :class:`~sb3_road.common.callbacks.BalancedReplayCallback`).
 
     Everything else (offline data held once, rewards and returns, ``VecNormalize``, ``offline_only()`` for
     pre-training, pickling the dataset as a reference) is :class:`MixedReplayBuffer`'s. ``offline_fraction`` is
@@ -211,6 +212,9 @@ class BalancedReplayBuffer(MixedReplayBuffer):
             priorities[self.offline_size :] = old.priorities[-online_leaves:]
         self.tree = SumTree(len(priorities))
         self.tree.set_all(priorities)
+        if not keep_online or not hasattr(self, "_unscored"):
+            #: online slots whose priority the density ratio has not written yet
+            self._unscored = np.zeros(online_leaves, dtype=bool)
 
     def reset(self) -> None:
         super().reset()
@@ -223,15 +227,17 @@ class BalancedReplayBuffer(MixedReplayBuffer):
         return (self.buffer_size if self.full else self.pos) * self.n_envs
 
     def new_online_priority(self) -> float:
-        """:return: the priority of a new online transition, ``M * f / ((1 - f) * N)``"""
+        """:return: the priority of an online transition not scored yet, ``M * f / ((1 - f) * N)``"""
         f = self.init_online_fraction
         return max(self.offline_size, 1) * f / ((1.0 - f) * max(self.online_size, 1))
 
     def add(self, obs, next_obs, action, reward, done, infos) -> None:  # type: ignore[no-untyped-def]
         pos = self.pos
         super().add(obs, next_obs, action, reward, done, infos)
-        leaves = self.offline_size + pos * self.n_envs + np.arange(self.n_envs)
-        self.tree.update(leaves, self.new_online_priority())
+        self._unscored[pos * self.n_envs + np.arange(self.n_envs)] = True
+        # every transition not scored yet takes the priority for the new N, so that together they keep the share f
+        unscored = np.flatnonzero(self._unscored)
+        self.tree.update(self.offline_size + unscored, self.new_online_priority())
 
     def update_priorities(self, leaf_indices: np.ndarray, priorities: np.ndarray) -> None:
         """
@@ -239,6 +245,8 @@ class BalancedReplayBuffer(MixedReplayBuffer):
         :param priorities: their new priorities (non-negative)
         """
         self.tree.update(leaf_indices, priorities)
+        leaf_indices = np.asarray(leaf_indices)
+        self._unscored[leaf_indices[leaf_indices >= self.offline_size] - self.offline_size] = False
 
     def online_share_of_priorities(self) -> float:
         """:return: the probability that one draw is an online transition"""
