@@ -79,7 +79,7 @@ def test_the_online_share_starts_near_init_online_fraction(point_dataset, fracti
     first = buffer.offline_size
     buffer.update_priorities(np.array([first]), np.array([7.0]))
     _add_online(buffer, 10, np.random.default_rng(1))
-    priorities = buffer.tree.priorities[first : first + buffer.online_size]
+    priorities = buffer.priorities()[first : first + buffer.online_size]
     assert priorities[0] == 7.0
     np.testing.assert_allclose(priorities[1:], buffer.new_online_priority())
 
@@ -90,7 +90,7 @@ def test_batches_draw_the_prioritised_rows(point_dataset):
     # all the weight on offline row 7 and online row 3
     priorities = np.zeros(buffer.tree.n_leaves)
     priorities[[7, buffer.offline_size + 3]] = [1.0, 3.0]
-    buffer.tree.set_all(priorities)
+    buffer.update_priorities(np.arange(buffer.tree.n_leaves), priorities)
     batch = buffer.sample(4000)
     offline = batch.is_offline.squeeze(1).numpy()
     np.testing.assert_array_equal(
@@ -108,13 +108,30 @@ def test_batches_draw_the_prioritised_rows(point_dataset):
     assert buffer.pop_sampled() == []
 
 
+def test_draws_follow_the_priorities_of_scored_and_unscored_transitions():
+    dataset = make_point_dataset(n_episodes=2)  # a few dozen offline transitions
+    buffer = BalancedReplayBuffer(30, OBS, ACT, device="cpu", dataset=dataset, init_online_fraction=0.4)
+    _add_online(buffer, 20, np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    leaves = np.concatenate([np.arange(0, buffer.offline_size, 2), buffer.offline_size + np.arange(0, 20, 3)])
+    buffer.update_priorities(leaves, rng.uniform(0.2, 5.0, len(leaves)))  # the other online ones stay unscored
+    assert 0 < buffer._n_unscored < 20
+    expected = buffer.priorities()[: buffer.offline_size + 20]
+    np.random.seed(0)
+    draws = np.concatenate([buffer._draw_leaves(512) for _ in range(300)])
+    counts = np.bincount(draws, minlength=len(expected))
+    assert len(counts) == len(expected)
+    assert chisquare(counts, expected / expected.sum() * len(draws)).pvalue > 1e-3
+
+
 def test_a_ring_buffer_slot_that_is_overwritten_takes_the_new_priority(point_dataset):
     buffer = BalancedReplayBuffer(5, OBS, ACT, device="cpu", dataset=point_dataset)
     _add_online(buffer, 5, np.random.default_rng(0))
     first_leaf = buffer.offline_size
     buffer.update_priorities(np.array([first_leaf]), np.array([123.0]))
     _add_online(buffer, 1, np.random.default_rng(1))  # wraps around onto slot 0
-    assert buffer.tree.priorities[first_leaf] == pytest.approx(buffer.new_online_priority())
+    assert buffer.priorities()[first_leaf] == pytest.approx(buffer.new_online_priority())
+    assert buffer.tree.priorities[first_leaf] == 0.0  # unscored again: its shared priority lives outside the tree
     assert buffer.online_size == 5
 
 
@@ -208,25 +225,25 @@ def test_a_run_rescores_the_batches_and_logs_the_offline_fraction(tmp_path, poin
     model.set_logger(configure(str(tmp_path), ["csv"]))
     model.pretrain(5)
     callback = BalancedReplayCallback(batch_size=32, net_arch=(16, 16))
-    tree = model.replay_buffer.tree
-    draw, not_rescored_at_draw = tree.sample, []
+    buffer = model.replay_buffer
+    draw, not_rescored_at_draw = buffer._draw_leaves, []
 
-    def recording_draw(n, rng=None):
-        not_rescored_at_draw.append(len(model.replay_buffer._sampled))
-        return draw(n, rng)
+    def recording_draw(n):
+        not_rescored_at_draw.append(len(buffer._sampled))
+        return draw(n)
 
-    tree.sample = recording_draw
+    buffer._draw_leaves = recording_draw
     model.learn(60, callback=callback, log_interval=1)
     assert model._n_updates - 5 == 60 and len(not_rescored_at_draw) == 60
     assert set(not_rescored_at_draw) == {0}  # every earlier batch was rescored before the next draw
     # one network step per gradient step: every batch was rescored, the last one when training ended
     assert callback.estimator.optimizer.state_dict()["state"][0]["step"] == 60
     assert model.replay_buffer.before_sample is None and model.replay_buffer.pop_sampled() == []
-    buffer = model.replay_buffer
-    online = buffer.tree.priorities[buffer.offline_size : buffer.offline_size + buffer.online_size]
-    initial = [buffer.offline_size * 0.3 / (0.7 * n) for n in range(1, 61)]
-    assert not np.allclose(online, initial)  # the callback rewrote priorities
-    assert np.all(online[online != np.array(initial)] >= 1e-3)
+    # the callback rewrote the priorities of the drawn online transitions, within the clip range
+    scored = buffer.priorities()[buffer.offline_size : buffer.offline_size + buffer.online_size][~buffer._unscored[:60]]
+    assert len(scored) > 30 and len(np.unique(scored)) > 10
+    assert np.all((scored >= 1e-3) & (scored <= 1e3))
+    assert buffer._n_unscored == int(buffer._unscored.sum()) == 60 - len(scored)
     offline = buffer.tree.priorities[: buffer.offline_size]
     assert np.any(offline != 1.0) and np.all((offline >= 1e-3) & (offline <= 1e3))
     with open(tmp_path / "progress.csv", newline="") as file:
@@ -257,6 +274,7 @@ def test_save_and_load_keep_the_buffer_and_the_network(tmp_path):
     assert isinstance(loaded.replay_buffer, BalancedReplayBuffer) and loaded.replay_buffer.init_online_fraction == 0.3
     loaded.load_replay_buffer(tmp_path / "buffer.pkl")
     np.testing.assert_array_equal(loaded.replay_buffer.tree.nodes, model.replay_buffer.tree.nodes)
+    np.testing.assert_array_equal(loaded.replay_buffer.priorities(), model.replay_buffer.priorities())
     assert loaded.replay_buffer.online_size == model.replay_buffer.online_size >= 30
 
     restored = BalancedReplayCallback(batch_size=16, net_arch=(8,))

@@ -124,10 +124,11 @@ class BalancedReplayBuffer(MixedReplayBuffer):
     The tree has one leaf per offline transition (priority 1 at the start) and one per online slot of SB3's ring
     buffer (``buffer_size * n_envs``, priority 0 until filled). Until the density ratio scores it, an online
     transition has the priority ``M * f / ((1 - f) * N)``, with ``M`` the number of offline transitions, ``N`` the
-    number of online transitions stored and ``f = init_online_fraction``; each new transition sets it, for the new
-    ``N``, on all the unscored ones. So while none is scored the online part holds exactly the share ``f`` of the
-    total, however many transitions come before the first gradient step (one, or a whole episode). Once drawn, a
-    transition's priority is rewritten from the density ratio (:meth:`update_priorities`, called by
+    number of online transitions stored and ``f = init_online_fraction``; all the unscored transitions share this
+    value for the current ``N`` (kept outside the tree, so a new ``N`` costs nothing per transition). So while none
+    is scored the online part holds exactly the share ``f`` of the total, however many transitions come before the
+    first gradient step (one, or a whole episode). Once drawn, a transition's priority is rewritten from the density
+    ratio (:meth:`update_priorities`, called by
     :class:`~sb3_road.common.callbacks.BalancedReplayCallback`).
 
     Everything else (offline data held once, rewards and returns, ``VecNormalize``, ``offline_only()`` for
@@ -213,8 +214,9 @@ class BalancedReplayBuffer(MixedReplayBuffer):
         self.tree = SumTree(len(priorities))
         self.tree.set_all(priorities)
         if not keep_online or not hasattr(self, "_unscored"):
-            #: online slots whose priority the density ratio has not written yet
+            #: online slots whose priority the density ratio has not written yet (their leaves hold 0)
             self._unscored = np.zeros(online_leaves, dtype=bool)
+            self._n_unscored = 0
 
     def reset(self) -> None:
         super().reset()
@@ -234,10 +236,12 @@ class BalancedReplayBuffer(MixedReplayBuffer):
     def add(self, obs, next_obs, action, reward, done, infos) -> None:  # type: ignore[no-untyped-def]
         pos = self.pos
         super().add(obs, next_obs, action, reward, done, infos)
-        self._unscored[pos * self.n_envs + np.arange(self.n_envs)] = True
-        # every transition not scored yet takes the priority for the new N, so that together they keep the share f
-        unscored = np.flatnonzero(self._unscored)
-        self.tree.update(self.offline_size + unscored, self.new_online_priority())
+        slots = pos * self.n_envs + np.arange(self.n_envs)
+        self._n_unscored += int(np.count_nonzero(~self._unscored[slots]))
+        self._unscored[slots] = True
+        # the unscored transitions share one priority, new_online_priority(): they live outside the tree (leaf 0),
+        # so that a new N costs nothing per transition
+        self.tree.update(self.offline_size + slots, 0.0)
 
     def update_priorities(self, leaf_indices: np.ndarray, priorities: np.ndarray) -> None:
         """
@@ -246,12 +250,35 @@ class BalancedReplayBuffer(MixedReplayBuffer):
         """
         self.tree.update(leaf_indices, priorities)
         leaf_indices = np.asarray(leaf_indices)
-        self._unscored[leaf_indices[leaf_indices >= self.offline_size] - self.offline_size] = False
+        slots = np.unique(leaf_indices[leaf_indices >= self.offline_size] - self.offline_size)
+        self._n_unscored -= int(np.count_nonzero(self._unscored[slots]))
+        self._unscored[slots] = False
+
+    def priorities(self) -> np.ndarray:
+        """:return: every leaf's priority (a copy), the unscored online transitions' shared one included"""
+        priorities = self.tree.priorities.copy()
+        priorities[self.offline_size :][self._unscored] = self.new_online_priority()
+        return priorities
+
+    def _unscored_mass(self) -> float:
+        return self._n_unscored * self.new_online_priority() if self._n_unscored else 0.0
 
     def online_share_of_priorities(self) -> float:
         """:return: the probability that one draw is an online transition"""
-        total = self.tree.total
-        return float(self.tree.priorities[self.offline_size :].sum() / total) if total > 0 else 0.0
+        unscored = self._unscored_mass()
+        total = self.tree.total + unscored
+        online = float(self.tree.priorities[self.offline_size :].sum()) + unscored
+        return online / total if total > 0 else 0.0
+
+    def _draw_leaves(self, n: int) -> np.ndarray:
+        """``n`` leaves, each with probability priority / total (the unscored ones at their shared priority)."""
+        scored, unscored = self.tree.total, self._unscored_mass()
+        n_unscored = int(np.count_nonzero(np.random.random(n) * (scored + unscored) >= scored)) if unscored else 0
+        leaves = self.tree.sample(n - n_unscored) if n_unscored < n else np.empty(0, dtype=np.int64)
+        if n_unscored:
+            slots = np.flatnonzero(self._unscored)
+            leaves = np.concatenate([leaves, self.offline_size + slots[np.random.randint(0, len(slots), n_unscored)]])
+        return np.sort(leaves)
 
     def pop_sampled(self) -> list[tuple[np.ndarray, float]]:
         """:return: ``(leaf indices, offline share)`` of each batch drawn by priority since the last call; forgets them"""
@@ -272,7 +299,7 @@ class BalancedReplayBuffer(MixedReplayBuffer):
             return super().sample(batch_size, env)
         if self.before_sample is not None:
             self.before_sample()
-        leaves = np.sort(self.tree.sample(batch_size))  # offline leaves come first, as in MixedReplayBuffer's batches
+        leaves = self._draw_leaves(batch_size)  # sorted: offline rows come first, as in MixedReplayBuffer's batches
         n_offline = int(np.searchsorted(leaves, self.offline_size))
         if n_offline > 0 and not self._offline:
             raise ValueError("The buffer has no offline data: call model.replay_buffer.set_dataset(dataset).")
