@@ -55,6 +55,9 @@ def test_sum_tree_updates_agree_with_a_rebuild():
         tree.update(indices, values)
         for index, value in zip(indices, values, strict=True):
             leaves[index] = value
+        single = int(rng.integers(0, 1000))  # the one-leaf path of an env step's add()
+        tree.update(np.array([single]), 2.5)
+        leaves[single] = 2.5
     rebuilt.set_all(leaves)
     np.testing.assert_allclose(tree.nodes, rebuilt.nodes, rtol=1e-12)
     with pytest.raises(ValueError, match="non-negative"):

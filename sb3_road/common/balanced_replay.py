@@ -65,6 +65,12 @@ class SumTree:
             return
         nodes = indices + self.first_leaf
         self.nodes[nodes] = values
+        if nodes.size == 1:  # one new online transition per env step: plain indexing beats array operations
+            node, tree = int(nodes[0]), self.nodes
+            for _ in range(self.depth):
+                node >>= 1
+                tree[node] = tree[2 * node] + tree[2 * node + 1]
+            return
         for _ in range(self.depth):
             nodes = np.unique(nodes >> 1)
             self.nodes[nodes] = self.nodes[2 * nodes] + self.nodes[2 * nodes + 1]
