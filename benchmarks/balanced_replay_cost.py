@@ -14,7 +14,8 @@ depend on them) and the same online data:
 The variants are timed in interleaved blocks of ``--steps`` steps, ``--repeats`` times, and the median of the
 per-step times is reported, with the parts of Balanced Replay's step (the prioritized draw and the callback's
 update) timed separately in the same blocks. On a shared CPU the difference of two whole steps is noisier than the
-extra cost itself; the sum of the parts (callback + sum-tree draw - mixed draw) measures it directly.
+extra cost itself; the sum of the parts (callback + sum-tree draw - mixed draw) measures it directly. The cost of
+adding one transition (once per env step) is timed for both buffers too.
 
 Usage: ``python benchmarks/balanced_replay_cost.py [--offline 1000000] [--online 100000] [--steps 10] [--repeats 5]``
 """
@@ -135,8 +136,21 @@ def main() -> None:
         buffer.before_sample = timed_update
         return plain / args.steps, prioritized / args.steps
 
+    one_obs = np.zeros((1, OBS_DIM), np.float32)
+    one_action = np.zeros((1, ACT_DIM), np.float32)
+
+    def time_adds() -> tuple[float, float]:
+        times = []
+        for model in (mixed, balanced):  # the buffers are full: each add overwrites the oldest slot, as in a long run
+            start = time.perf_counter()
+            for _ in range(20 * args.steps):
+                model.replay_buffer.add(one_obs, one_obs, one_action, np.zeros(1), np.zeros(1), [{}])
+            times.append((time.perf_counter() - start) / (20 * args.steps))
+        return times[0], times[1]
+
     time_mixed(), time_balanced()  # warm-up
-    results: dict[str, list[float]] = {key: [] for key in ("mixed", "balanced", "callback", "draw_mixed", "draw_balanced")}
+    keys = ("mixed", "balanced", "callback", "draw_mixed", "draw_balanced", "add_mixed", "add_balanced")
+    results: dict[str, list[float]] = {key: [] for key in keys}
     for _ in range(args.repeats):
         results["mixed"].append(time_mixed())
         step, in_callback = time_balanced()
@@ -145,6 +159,9 @@ def main() -> None:
         draw_mixed, draw_balanced = time_draws()
         results["draw_mixed"].append(draw_mixed)
         results["draw_balanced"].append(draw_balanced)
+        add_mixed, add_balanced = time_adds()
+        results["add_mixed"].append(add_mixed)
+        results["add_balanced"].append(add_balanced)
     median = {key: statistics.median(values) for key, values in results.items()}
     extra = median["balanced"] - median["mixed"]
     print(f"offline {args.offline}, online {args.online}, {args.repeats} x {args.steps} steps, batch 256, 1 thread")
@@ -154,6 +171,8 @@ def main() -> None:
     print(f"  of which the callback      {median['callback'] * 1e3:8.2f} ms  (density-ratio update + priorities)")
     print(f"draw of 256, mixed           {median['draw_mixed'] * 1e3:8.2f} ms")
     print(f"draw of 256, sum-tree        {median['draw_balanced'] * 1e3:8.2f} ms")
+    print(f"add of one transition, mixed {median['add_mixed'] * 1e6:8.1f} us")
+    print(f"add of one transition, BR    {median['add_balanced'] * 1e6:8.1f} us  (per env step, not per gradient step)")
     parts = median["callback"] + median["draw_balanced"] - median["draw_mixed"]
     print(f"extra from the parts         {parts * 1e3:8.2f} ms  (callback + sum-tree draw - mixed draw)")
     if args.json:
