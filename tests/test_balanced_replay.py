@@ -314,6 +314,22 @@ def test_the_spec_selects_balanced_replay():
         parse_mixing_spec("balanced")
 
 
+def test_configs_build_balanced_replay_and_zoo_refuses_it(npz_dataset):
+    from sb3_road.config import build_model
+    from sb3_road.zoo import MixingSpecCallback
+
+    config = dict(env=POINT_ENV_ID, dataset=npz_dataset, mixing="balanced-replay:0.4", batch_size=16, cql_n_actions=2)
+    # the zoo files set ROAD's update interval; it does not apply to Balanced Replay
+    with pytest.warns(UserWarning, match="update_every_steps ignored"):
+        model, callbacks, info = build_model({**config, "mixing_kwargs": {"update_every_steps": 250}})
+    assert isinstance(model.replay_buffer, BalancedReplayBuffer) and model.replay_buffer.init_online_fraction == 0.4
+    assert [type(callback) for callback in callbacks] == [BalancedReplayCallback] and info.strategy is None
+    with pytest.raises(ValueError, match="learning_rate, batch_size, net_arch"):
+        build_model({**config, "mixing_kwargs": {"window": 3}})
+    with pytest.raises(ValueError, match="sb3-road train --mixing balanced-replay"):
+        MixingSpecCallback("balanced-replay")
+
+
 def _train_args(dataset, spec, out):
     return [
         "train", "--env", POINT_ENV_ID, "--dataset", dataset, "--mixing", spec, "--offline-steps", "10",
