@@ -65,7 +65,10 @@ def _add_train_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--algo", default=None, help="calql, cql, sac, td3 or tqc (default calql)")
     parser.add_argument("--dataset", default=None, metavar="ID|PATH", help="Minari id, Minari folder or .npz file")
     parser.add_argument(
-        "--mixing", default=None, metavar="SPEC", help="road, road:c=0.5, fixed:0.3, buffer, decreasing, uniform, ..."
+        "--mixing",
+        default=None,
+        metavar="SPEC",
+        help="road, road:c=0.5, fixed:0.3, buffer, decreasing, uniform, balanced-replay, ...",
     )
     parser.add_argument("--offline-steps", type=int, default=None, metavar="N", help="offline gradient steps")
     parser.add_argument("--online-steps", type=int, default=None, metavar="N", help="online environment steps")

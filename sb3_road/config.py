@@ -76,7 +76,7 @@ class BuildInfo:
     :param config: the fully resolved configuration (JSON/YAML-safe values only)
     :param algorithm_kwargs: the keyword arguments given to the algorithm's constructor
     :param dataset: the offline dataset (``OfflineDataset``) or None
-    :param strategy: the mixing strategy object, or None (``buffer`` mode, or no MixedReplayBuffer)
+    :param strategy: the mixing strategy object, or None (``buffer`` mode, ``balanced-replay``, or no MixedReplayBuffer)
     :param make_env: a function that makes a fresh environment for evaluation
     """
 
