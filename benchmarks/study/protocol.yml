@@ -26,7 +26,8 @@ presets:
     eval_episodes: 20
     params: {}
 
-# task name -> environment id and dataset (the datasets are made here with `sb3-road collect TASK`)
+# task name -> environment id and dataset (the datasets are made here with `sb3-road collect TASK`), and optionally
+# eval_episodes
 tasks:
   pointmaze-medium-diverse: {env: sb3_road/PointMaze-Medium-Eval-v0, dataset: sb3_road/pointmaze-medium-diverse-v0}
   pointmaze-large-diverse: {env: sb3_road/PointMaze-Large-Eval-v0, dataset: sb3_road/pointmaze-large-diverse-v0}
@@ -34,11 +35,26 @@ tasks:
   relocate-cloned: {env: sb3_road/relocate-binary-v0, dataset: sb3_road/relocate-cloned-v0}
   pen-cloned: {env: sb3_road/pen-binary-v0, dataset: sb3_road/pen-cloned-v0}
   door-cloned-low: {env: sb3_road/door-binary-v0, dataset: sb3_road/door-cloned-low-v0}
+  # dense reward, 1000-step episodes: 5 evaluation episodes (the binary tasks need the preset's 20)
+  halfcheetah-random: {env: HalfCheetah-v5, dataset: sb3_road/halfcheetah-random-v0, eval_episodes: 5}
+  halfcheetah-medium-replay: {env: HalfCheetah-v5, dataset: sb3_road/halfcheetah-medium-replay-v0, eval_episodes: 5}
 
 methods:
   main: [fixed:0.0, fixed:0.1, fixed:0.2, fixed:0.3, fixed:0.4, fixed:0.5, buffer, decreasing, uniform, road, road:bonus=ucb1]
   appendix: [discounted-ucb, sliding-window-ucb, delayed-ucb]
   sensitivity: [road:c=0.1, road:c=0.5, road:c=2, road:bonus=ucb1:c=0.1, road:bonus=ucb1:c=0.5, road:bonus=ucb1:c=2]
+  # Appendix F: Balanced Replay against ROAD and the fixed ratios (which the same tasks' main block runs)
+  balanced_replay: [balanced-replay]
+  # Appendix G: PEX with the fixed ratios and with ROAD (issue 13)
+  pex:
+    - {mixing: fixed:0.0, params: {policy_expansion: true}, label: pex+fixed:0.0}
+    - {mixing: fixed:0.1, params: {policy_expansion: true}, label: pex+fixed:0.1}
+    - {mixing: fixed:0.2, params: {policy_expansion: true}, label: pex+fixed:0.2}
+    - {mixing: fixed:0.3, params: {policy_expansion: true}, label: pex+fixed:0.3}
+    - {mixing: fixed:0.4, params: {policy_expansion: true}, label: pex+fixed:0.4}
+    - {mixing: fixed:0.5, params: {policy_expansion: true}, label: pex+fixed:0.5}
+    - {mixing: road, params: {policy_expansion: true}, label: pex+road}
+    - {mixing: road:bonus=ucb1, params: {policy_expansion: true}, label: pex+road:bonus=ucb1}
 
 # the grid: each block is tasks x backbones x methods x seeds
 grid:
@@ -46,3 +62,5 @@ grid:
   - {tasks: [pointmaze-medium-diverse, door-cloned], backbones: [cql], methods: main}
   - {tasks: [pointmaze-medium-diverse, door-cloned], backbones: [calql], methods: appendix}
   - {tasks: [pointmaze-medium-diverse, door-cloned], backbones: [calql], methods: sensitivity}
+  - {tasks: [pointmaze-medium-diverse, door-cloned], backbones: [calql], methods: balanced_replay}
+  - {tasks: [halfcheetah-random, halfcheetah-medium-replay], backbones: [cql], methods: pex}

@@ -58,9 +58,20 @@ def load_protocol(path: str, preset: str) -> tuple[dict, dict]:
     return protocol, protocol["presets"][preset]
 
 
-def cells(protocol: dict, tasks, backbones, methods, seeds) -> list[tuple[str, str, str, int]]:
+def method_entry(method: "str | dict") -> tuple[str, str, dict]:
+    """
+    :param method: a mixing spec, or ``{mixing: SPEC, params: {key: value}, label: NAME}`` for a method that also
+        sets algorithm options (PEX: ``params: {policy_expansion: true}``)
+    :return: ``(label, mixing spec, params)``
+    """
+    if isinstance(method, str):
+        return method, method, {}
+    return str(method.get("label") or method["mixing"]), str(method["mixing"]), dict(method.get("params") or {})
+
+
+def cells(protocol: dict, tasks, backbones, methods, seeds) -> list[tuple[str, str, "str | dict", int]]:
     """:return: the ``(task, backbone, method, seed)`` cells of the grid that pass the filters, without repeats"""
-    out: list[tuple[str, str, str, int]] = []
+    out: list[tuple[str, str, str | dict, int]] = []
     for block in protocol["grid"]:
         block_methods = protocol["methods"][block["methods"]]
         for seed in seeds:
@@ -69,7 +80,7 @@ def cells(protocol: dict, tasks, backbones, methods, seeds) -> list[tuple[str, s
                     for method in block_methods:
                         if (tasks and task not in tasks) or (backbones and backbone not in backbones):
                             continue
-                        if methods and method not in methods:
+                        if methods and method_entry(method)[0] not in methods:
                             continue
                         cell = (task, backbone, method, seed)
                         if cell not in out:
@@ -82,7 +93,7 @@ def base_args(protocol: dict, preset: dict, task: str, backbone: str, seed: int)
     args = [
         os.path.join(ROOT, "zoo_configs", f"{backbone}.yml"),
         "--env", spec["env"], "--dataset", spec["dataset"], "--algo", backbone, "--seed", str(seed),
-        "--eval-every", str(preset["eval_every"]), "--eval-episodes", str(preset["eval_episodes"]),
+        "--eval-every", str(preset["eval_every"]), "--eval-episodes", str(spec.get("eval_episodes", preset["eval_episodes"])),
     ]  # fmt: skip
     if preset.get("offline_steps") is not None:
         args += ["--offline-steps", str(preset["offline_steps"])]
@@ -105,11 +116,16 @@ def make_jobs(protocol: dict, preset: dict, grid: list[tuple[str, str, str, int]
         return jobs
     for task, backbone, method, seed in grid:
         parent = pretrain[(task, backbone, seed)]
-        folder = os.path.join(out, "finetune", task, backbone, safe(method), f"s{seed}")
-        args = [*base_args(protocol, preset, task, backbone, seed), "--mixing", method, "--pretrained", parent.out]
+        label, mixing, params = method_entry(method)
+        folder = os.path.join(out, "finetune", task, backbone, safe(label), f"s{seed}")
+        args = [*base_args(protocol, preset, task, backbone, seed), "--mixing", mixing, "--pretrained", parent.out]
+        for key, value in params.items():
+            args += ["-p", f"{key}={value}"]
+        if label != mixing:
+            args += ["-p", f"label={label}"]
         if preset.get("online_steps") is not None:
             args += ["--online-steps", str(preset["online_steps"])]
-        job = Job(f"finetune {task} {backbone} {method} s{seed}", folder, args, depends_on=parent)
+        job = Job(f"finetune {task} {backbone} {label} s{seed}", folder, args, depends_on=parent)
         parent.dependents.append(job)
         jobs.append(job)
     return jobs

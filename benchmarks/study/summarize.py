@@ -57,7 +57,7 @@ def run_row(path: str, root: str) -> dict:
     return {
         "task": parts[0],
         "backbone": parts[1],
-        "method": config.get("mixing"),
+        "method": config.get("label") or config.get("mixing"),
         "seed": int(config["seed"]),
         "pretrain_score": pretrain_score,
         "start_score": float(scores[0]) if len(scores) else math.nan,
@@ -127,7 +127,7 @@ def _fmt(mean: float, se: float) -> str:
 
 
 def _method_order(method: str) -> tuple[int, str]:
-    order = ("fixed:", "buffer", "decreasing", "uniform", "road", "discounted", "sliding", "delayed")
+    order = ("fixed:", "buffer", "decreasing", "uniform", "road", "discounted", "sliding", "delayed", "balanced", "pex")
     return next((i for i, prefix in enumerate(order) if method.startswith(prefix)), len(order)), method
 
 
