@@ -50,6 +50,7 @@ RUN_DEFAULTS: dict[str, Any] = {
     "env_kwargs": {},
     "policy": "MlpPolicy",
     "label": None,  # the method's name in plots (default: the mixing spec)
+    "task": None,  # the task's name in plots and sweeps (default: the env id); tells apart datasets of one env
 }
 
 #: Keys of rl-zoo3's format that are translated into run keys (rl-zoo3 name -> ours).

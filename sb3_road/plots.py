@@ -49,7 +49,7 @@ class Run:
 
     @property
     def task(self) -> str:
-        return str(self.config.get("env", "?"))
+        return str(self.config.get("task") or self.config.get("env", "?"))
 
     @property
     def seed(self) -> Any:

@@ -23,6 +23,7 @@ import os
 import shutil
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -62,6 +63,30 @@ class RunResult:
     def best_score(self) -> float:
         scores = [score for _, score, _ in self.evaluations if not math.isnan(score)]
         return max(scores) if scores else math.nan
+
+
+@dataclass
+class EvaluationEvent:
+    """
+    One evaluation of a run, as given to the ``on_evaluation`` hook of :func:`train_run` (``sb3-road sweep``
+    reports it to Ray Tune).
+
+    :param step: the online environment step
+    :param normalized_score: the normalized score (NaN when the task has none)
+    :param mean_return: the mean episode return
+    :param mixing_ratio: the offline fraction ``m`` in play (None in ``buffer`` mode)
+    :param online_steps: the run's target number of online steps
+    :param save_checkpoint: ``save_checkpoint(folder)`` writes the run as it is now (``config.yml``,
+        ``progress.csv``, ``mixing_history.csv``, ``model.zip``, ``mixing_state.json``) into ``folder``, a run
+        folder that ``train_run(resume=folder)`` continues
+    """
+
+    step: int
+    normalized_score: float
+    mean_return: float
+    mixing_ratio: float | None
+    online_steps: int
+    save_checkpoint: Callable[[str], None]
 
 
 def is_run_dir(path: str) -> bool:
@@ -137,12 +162,20 @@ class EvalAndProgressCallback(BaseCallback):
     :param total_timesteps: the phase's environment steps (for the bar)
     :param result: where the evaluations are kept
     :param progress_bar: show the bar
+    :param on_evaluation: called after each evaluation with ``(step, normalized score, mean return)``
     """
 
     def __init__(
-        self, evaluator: Evaluator, eval_every: int, total_timesteps: int, result: RunResult, progress_bar: bool = True
+        self,
+        evaluator: Evaluator,
+        eval_every: int,
+        total_timesteps: int,
+        result: RunResult,
+        progress_bar: bool = True,
+        on_evaluation: Callable[[int, float, float], None] | None = None,
     ) -> None:
         super().__init__(verbose=0)
+        self.on_evaluation = on_evaluation
         self.evaluator = evaluator
         self.eval_every = eval_every
         self.total = total_timesteps
@@ -167,6 +200,8 @@ class EvalAndProgressCallback(BaseCallback):
             self.result.evaluations.pop()
         self.result.evaluations.append((step, score, mean_return))
         self._update_postfix()
+        if self.on_evaluation is not None:
+            self.on_evaluation(step, score, mean_return)
         return score
 
     def _mixing_ratio(self) -> float | None:
@@ -309,6 +344,7 @@ def train_run(
     resume: str | None = None,
     progress_bar: bool = True,
     verbose: int = 0,
+    on_evaluation: Callable[[EvaluationEvent], None] | None = None,
 ) -> RunResult:
     """
     Pre-train offline, fine-tune online, evaluate, and write the run folder.
@@ -322,6 +358,8 @@ def train_run(
         The online part of the replay buffer starts empty again, as it is not saved.
     :param progress_bar: show progress bars
     :param verbose: verbosity of the model
+    :param on_evaluation: called with an :class:`EvaluationEvent` after each evaluation (``sb3-road sweep``
+        reports the score to Ray Tune and saves a checkpoint with it)
     :return: the :class:`RunResult`
     """
     start_time = time.time()
@@ -344,7 +382,9 @@ def train_run(
     else:
         os.makedirs(staging)
     try:
-        result = _run_in(staging, config, overrides, env_id, resume is not None, progress_bar, verbose, start_time)
+        result = _run_in(
+            staging, config, overrides, env_id, resume is not None, progress_bar, verbose, start_time, on_evaluation
+        )
         _publish(staging, out)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
@@ -362,6 +402,7 @@ def _run_in(
     progress_bar: bool,
     verbose: int,
     start_time: float,
+    on_evaluation: Callable[[EvaluationEvent], None] | None = None,
 ) -> RunResult:
     from stable_baselines3.common.logger import configure
 
@@ -387,7 +428,18 @@ def _run_in(
             model.pretrain(resolved["offline_steps"] - done_offline, progress_bar=progress_bar)
         online_done = int(model.num_timesteps)
         remaining = resolved["online_steps"] - online_done
-        monitor = EvalAndProgressCallback(evaluator, resolved["eval_every"], max(remaining, 0), result, progress_bar)
+        hook = None
+        if on_evaluation is not None:
+
+            def save_checkpoint(folder: str) -> None:
+                _save_run_state(folder, staging, model, mixing_callback)
+
+            def hook(step: int, score: float, mean_return: float) -> None:
+                buffer = getattr(model, "replay_buffer", None)
+                ratio = None if buffer is None or buffer.mode == "buffer" else float(buffer.offline_fraction)
+                on_evaluation(EvaluationEvent(step, score, mean_return, ratio, resolved["online_steps"], save_checkpoint))
+
+        monitor = EvalAndProgressCallback(evaluator, resolved["eval_every"], max(remaining, 0), result, progress_bar, hook)
         monitor.init_callback(model)
         if not resuming:
             monitor.evaluate()  # the score after offline pre-training, at online step 0
@@ -427,6 +479,22 @@ def _run_in(
         },
     )
     return result
+
+
+def _save_run_state(folder: str, staging: str, model: Any, mixing_callback: Any) -> None:
+    """Write the run as it is now into ``folder``: a run folder that ``train_run(resume=folder)`` continues."""
+    os.makedirs(folder, exist_ok=True)
+    for name in ("config.yml", "progress.csv", "progress.previous.csv"):
+        if os.path.isfile(os.path.join(staging, name)):
+            shutil.copyfile(os.path.join(staging, name), os.path.join(folder, name))
+    if os.path.isfile(os.path.join(folder, "progress.previous.csv")):  # a resumed run: its earlier rows first
+        _merge_progress(os.path.join(folder, "progress.previous.csv"), os.path.join(folder, "progress.csv"))
+        os.remove(os.path.join(folder, "progress.previous.csv"))
+    model.save(os.path.join(folder, "model.zip"))
+    history = list(mixing_callback.history) if mixing_callback is not None else []
+    if mixing_callback is not None:
+        mixing_callback.save_mixing_state(os.path.join(folder, "mixing_state.json"))
+    _write_history(os.path.join(folder, "mixing_history.csv"), history)
 
 
 def _log_formats() -> list[str]:
