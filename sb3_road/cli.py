@@ -5,7 +5,8 @@ The ``sb3-road`` command line: a thin dispatcher, one ``_add_<cmd>_parser`` and 
   :func:`sb3_road.config.build_model`;
 - ``sb3-road plot``: the paper's figures from run folders (:mod:`sb3_road.plots`);
 - ``sb3-road demo``: Cal-QL with ROAD and with Fixed-0.5 on a small local PointMaze dataset, side by side;
-- ``sb3-road collect``: make a dataset (:mod:`sb3_road.datasets.cli`).
+- ``sb3-road collect``: make a dataset (:mod:`sb3_road.datasets.cli`);
+- ``sb3-road sweep``: a grid of runs as Ray Tune trials (:mod:`sb3_road.sweep`).
 
 Bad input (an unknown environment, algorithm, mixing spec or key, a config that does not parse, a dataset that
 does not fit the environment, ``--resume`` of a folder that is not a run) exits with code 2 and a one-line
@@ -181,6 +182,55 @@ def _run_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------------------------- sweep
+def _add_sweep_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "sweep",
+        help="run a grid of tasks x methods x algorithms x seeds on Ray Tune",
+        description="Run every cell of GRID.yml (a base config and its axes) as a Ray Tune trial that writes the run "
+        "folder `sb3-road train` writes, under OUT/runs/; then write OUT/results.csv and OUT/figures/. Without "
+        "--address Ray runs in this process on this machine's cores; --address auto (or ray://HOST:PORT) runs the "
+        "same grid on an existing Ray cluster. Needs the sweep extra: pip install 'sb3_road[sweep]'.",
+    )
+    parser.add_argument("grid", metavar="GRID.yml", help="grid file (see docs/cli.md)")
+    parser.add_argument("--address", default=None, metavar="ADDR", help="Ray cluster: auto, HOST:PORT or ray://HOST:PORT")
+    parser.add_argument("--num-cpus", type=int, default=None, metavar="N", help="CPUs of the embedded Ray (default: all)")
+    parser.add_argument("--cpus-per-trial", type=float, default=1.0, metavar="C", help="CPUs per trial (default 1)")
+    parser.add_argument("--gpus-per-trial", type=float, default=0.0, metavar="G", help="GPUs per trial (default 0)")
+    parser.add_argument("--out", default=None, metavar="DIR", help="the sweep's folder (default runs/sweeps/<grid name>)")
+    parser.add_argument("--resume", action="store_true", help="continue the sweep in --out: run only unfinished trials")
+    parser.add_argument("--max-failures", type=int, default=3, metavar="N", help="restarts of a failed trial (default 3)")
+    parser.add_argument("--no-figures", action="store_true", help="do not draw figures/curves.png and aggregate.png")
+    parser.add_argument(
+        "--num-threads", type=int, default=1, help="PyTorch CPU threads of each trial (default 1, the fastest on shared cores)"
+    )
+    parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
+    parser.set_defaults(handler=_run_sweep)
+
+
+def _run_sweep(args: argparse.Namespace) -> int:
+    try:
+        import ray  # noqa: F401
+    except ImportError as error:
+        raise BadInput(f"sb3-road sweep needs Ray Tune: pip install 'sb3_road[sweep]' ({error}).") from error
+    from sb3_road.sweep import format_summary, run_sweep
+
+    result = run_sweep(
+        args.grid,
+        out=args.out,
+        address=args.address,
+        num_cpus=args.num_cpus,
+        cpus_per_trial=args.cpus_per_trial,
+        gpus_per_trial=args.gpus_per_trial,
+        resume=args.resume,
+        num_threads=args.num_threads,
+        max_failures=args.max_failures,
+        figures=not args.no_figures,
+    )
+    print(format_summary(result))
+    return 0 if not result.unfinished else 1
+
+
 # ---------------------------------------------------------------------------------------------- dispatch
 def build_parser() -> argparse.ArgumentParser:
     """
@@ -192,7 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_plot_parser(subparsers)
     _add_demo_parser(subparsers)
     _add_collect_parser(subparsers)
-    # `sweep` (a later issue) adds itself here with the same pattern
+    _add_sweep_parser(subparsers)
     return parser
 
 

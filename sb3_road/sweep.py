@@ -1,0 +1,755 @@
+"""
+``sb3-road sweep``: a grid of tasks x methods x algorithms x seeds, run as trials of Ray Tune.
+
+A grid file (YAML) names a base configuration and the axes of the grid::
+
+    base: ../calql-cpu.yml            # what `sb3-road train CONFIG.yml` reads (flat or rl-zoo3), relative to this file
+    name: study-cpu                   # the experiment's name (default: the grid file's name)
+    imports: [my_package.envs]        # modules each trial imports first (environments registered elsewhere)
+    params: {eval_episodes: 5}        # like -p key=value: set in every cell
+    axes:
+      task:                           # env id, or env + dataset (+ name, + any key set for this task only)
+        - {env: sb3_road/door-binary-v0, dataset: sb3_road/door-cloned-v0}
+        - {env: sb3_road/door-binary-v0, dataset: sb3_road/door-cloned-low-v0}
+      mixing: [fixed:0.5, buffer, road, "road:bonus=ucb1"]
+      algo: [calql, cql]
+      seed: [0, 1, 2, 3]
+      c: [0.5, 1.0]                   # any other configuration key is an axis too (like -p c=...)
+
+Each cell (one value on every axis) is one configuration, resolved by :func:`sb3_road.config.resolve_config`
+exactly as ``sb3-road train`` resolves its options, and each trial runs :func:`sb3_road.training.train_run` and
+writes its run folder under ``OUT/runs/<cell>``. Everything is checked before Ray starts: every cell's keys, its
+mixing spec, every environment and every dataset.
+
+Ray is imported only inside the functions that run the sweep: ``import sb3_road`` and parsing a grid do not load it.
+"""
+
+import copy
+import csv
+import importlib
+import itertools
+import json
+import math
+import os
+import shutil
+import socket
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import yaml
+
+from sb3_road.config import (
+    RUN_DEFAULTS,
+    _suggest,
+    algorithm_arguments,
+    algorithm_class,
+    load_dataset,
+    make_env_factory,
+    mixing_from_spec,
+    resolve_config,
+)
+
+#: Keys of a grid file.
+GRID_KEYS = ("base", "name", "imports", "params", "axes")
+#: Axes with a meaning of their own; any other axis is a configuration key.
+NAMED_AXES = ("task", "algo", "mixing", "seed")
+#: Keys of a task entry besides configuration keys.
+TASK_KEYS = ("env", "dataset", "name")
+#: The columns of ``results.csv`` that follow the axes.
+RESULT_COLUMNS = (
+    "status",
+    "final_normalized_score",
+    "auc_normalized_score",
+    "best_normalized_score",
+    "online_steps",
+    "wall_time_s",
+    "restarts",
+    "run_path",
+)
+
+
+@dataclass
+class Cell:
+    """
+    One point of the grid: one configuration, one trial, one run folder.
+
+    :param name: the trial's name and the run folder's name (unique in the grid)
+    :param axes: the value of each axis (the task by its name)
+    :param config: the resolved configuration (:func:`sb3_road.config.resolve_config`)
+    """
+
+    name: str
+    axes: dict[str, Any]
+    config: dict[str, Any]
+
+
+@dataclass
+class Grid:
+    """
+    A grid file, read.
+
+    :param path: the grid file
+    :param name: the experiment's name
+    :param base: the base configuration file (absolute path)
+    :param imports: modules each trial imports before it builds its environment
+    :param params: keys set in every cell
+    :param tasks: the task entries, each with ``env``, ``name`` and optional ``dataset`` and keys
+    :param axes: the other axes, name -> values
+    """
+
+    path: str
+    name: str
+    base: str
+    imports: list[str] = field(default_factory=list)
+    params: dict[str, Any] = field(default_factory=dict)
+    tasks: list[dict[str, Any]] = field(default_factory=list)
+    axes: dict[str, list[Any]] = field(default_factory=dict)
+
+    @property
+    def axis_names(self) -> list[str]:
+        """:return: ``task`` and the other axes, in the order of the cells' names"""
+        return ["task", *self.axes]
+
+    def cells(self) -> list[Cell]:
+        """
+        :return: every cell, resolved (task-major, then algo, mixing, other axes, seed)
+        :raises ValueError: when a cell does not resolve (the message names the cell)
+        """
+        cells = []
+        names = list(self.axes)
+        for task in self.tasks:
+            for values in itertools.product(*(self.axes[name] for name in names)):
+                axes = {"task": task["name"], **dict(zip(names, values))}
+                overrides = copy.deepcopy(self.params)
+                overrides.update({k: copy.deepcopy(v) for k, v in task.items() if k not in ("env", "name")})
+                overrides.update(copy.deepcopy(dict(zip(names, values))))
+                overrides["task"] = task["name"]
+                name = cell_name(axes)
+                try:
+                    config = resolve_config(self.base, overrides, task["env"])
+                except ValueError as error:
+                    raise ValueError(f"{self.path}: cell {name}: {error}") from error
+                cells.append(Cell(name=name, axes=axes, config=config))
+        return cells
+
+
+def cell_name(axes: dict[str, Any]) -> str:
+    """
+    :param axes: the value of each axis
+    :return: a file-safe name such as ``door-cloned-calql-road-s0`` (other axes as ``key=value``)
+    """
+    parts = [str(axes["task"])]
+    parts += [str(axes[key]) for key in ("algo", "mixing") if key in axes]
+    parts += [f"{key}={_short(value)}" for key, value in axes.items() if key not in NAMED_AXES]
+    if "seed" in axes:
+        parts.append(f"s{axes['seed']}")
+    name = "-".join(parts)
+    return "".join(char if char.isalnum() or char in "-_.=" else "_" for char in name)
+
+
+def _short(value: Any) -> str:
+    return json.dumps(value, sort_keys=True) if isinstance(value, (dict, list)) else str(value)
+
+
+def task_name(entry: dict[str, Any]) -> str:
+    """:return: the task's name: ``name``, else the dataset id without prefix and version, else the env id"""
+    if entry.get("name"):
+        return str(entry["name"])
+    source = entry.get("dataset") or entry["env"]
+    name = os.path.basename(str(source)) if str(source).endswith(".npz") else str(source)
+    for prefix in ("sb3_road/", "D4RL/"):
+        if name.startswith(prefix):
+            name = name[len(prefix) :]
+    name = name.removesuffix(".npz")
+    head, _, version = name.rpartition("-v")
+    if head and version.isdigit():
+        name = head
+    return name.replace("/", "-")
+
+
+# ---------------------------------------------------------------------------------------------- reading a grid
+def load_grid(path: str | os.PathLike) -> Grid:
+    """
+    Read a grid file and check its form (the cells are resolved by :meth:`Grid.cells`).
+
+    :param path: the grid file (YAML)
+    :return: the grid
+    :raises ValueError: on a file that does not parse, an unknown key or axis, or an empty grid
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"Grid file {path!r} does not exist.")
+    try:
+        with open(path) as file:
+            content = yaml.safe_load(file)
+    except yaml.YAMLError as error:
+        raise ValueError(f"Grid file {path!r} does not parse as YAML: {str(error).splitlines()[0]}") from error
+    if not isinstance(content, dict):
+        raise ValueError(f"Grid file {path!r} must be a mapping with 'base' and 'axes' (see docs/cli.md).")
+    for key in content:
+        if key not in GRID_KEYS:
+            raise ValueError(f"{path}: unknown key {key!r}{_suggest(key, GRID_KEYS)}; a grid file has {', '.join(GRID_KEYS)}.")
+    if not content.get("base"):
+        raise ValueError(f"{path}: no 'base' configuration (a file that `sb3-road train CONFIG.yml` reads).")
+    base = os.path.join(os.path.dirname(os.path.abspath(path)), os.fspath(content["base"]))
+    if not os.path.isfile(base):
+        raise ValueError(f"{path}: the base configuration {content['base']!r} does not exist ({base}).")
+    name = str(content.get("name") or os.path.splitext(os.path.basename(path))[0])
+    imports = content.get("imports") or []
+    if isinstance(imports, str):
+        imports = [imports]
+    params = content.get("params") or {}
+    if not isinstance(params, dict):
+        raise ValueError(f"{path}: 'params' must map configuration keys to values, not {params!r}.")
+    axes = content.get("axes") or {}
+    if not isinstance(axes, dict):
+        raise ValueError(f"{path}: 'axes' must map axis names to lists of values, not {axes!r}.")
+
+    grid = Grid(path=path, name=name, base=base, imports=[str(module) for module in imports], params=dict(params))
+    for axis, values in axes.items():
+        if not isinstance(values, list):
+            values = [values]
+        if not values:
+            raise ValueError(f"{path}: the grid is empty: axis {axis!r} has no values.")
+        if axis == "task":
+            grid.tasks = [_task_entry(path, value) for value in values]
+        else:
+            grid.axes[str(axis)] = values
+    if "task" not in axes:
+        grid.tasks = [{"env": None, "name": None}]
+    _check_axes(grid)
+    return grid
+
+
+def _task_entry(path: str, value: Any) -> dict[str, Any]:
+    entry = {"env": value} if isinstance(value, str) else value
+    if not isinstance(entry, dict) or not entry.get("env"):
+        raise ValueError(f"{path}: a task is an env id or a mapping with 'env' (and 'dataset'), not {value!r}.")
+    entry = dict(entry)
+    entry["name"] = task_name(entry)
+    return entry
+
+
+def _check_axes(grid: Grid) -> None:
+    """Unknown axes and keys fail here with the axis's name; the values fail in :meth:`Grid.cells`."""
+    if grid.tasks == [{"env": None, "name": None}]:
+        try:
+            env = resolve_config(grid.base, dict(grid.params)).get("env")
+        except ValueError as error:
+            raise ValueError(
+                f"{grid.path}: no 'task' axis, and the base configuration gives no single env ({error})"
+            ) from error
+        grid.tasks = [_task_entry(grid.path, env)]
+    algos = [str(algo).lower() for algo in grid.axes.get("algo", [])] or [_base_algo(grid)]
+    allowed = set(RUN_DEFAULTS) | {"replay_buffer_kwargs"}
+    for algo in algos:
+        allowed |= algorithm_arguments(algorithm_class(algo))
+    for axis in grid.axes:
+        if axis not in allowed:
+            raise ValueError(
+                f"{grid.path}: unknown axis {axis!r}{_suggest(axis, [*NAMED_AXES, *allowed])}; an axis is task, algo, "
+                "mixing, seed or a configuration key."
+            )
+        if axis in ("env", "dataset"):
+            raise ValueError(f"{grid.path}: give {axis!r} inside the 'task' axis ({{env: ..., dataset: ...}}).")
+    for task in grid.tasks:
+        for key in task:
+            if key not in TASK_KEYS and key not in allowed:
+                raise ValueError(
+                    f"{grid.path}: task {task['name']}: unknown key {key!r}{_suggest(key, [*TASK_KEYS, *allowed])}."
+                )
+    names = [task["name"] for task in grid.tasks]
+    duplicates = sorted({name for name in names if names.count(name) > 1})
+    if duplicates:
+        raise ValueError(f"{grid.path}: two tasks are named {duplicates[0]!r}; give them distinct 'name's.")
+
+
+def _is_flat(path: str) -> bool:
+    from sb3_road.config import _is_zoo_layout
+
+    with open(path) as file:
+        content = yaml.safe_load(file) or {}
+    return isinstance(content, dict) and not _is_zoo_layout(content)
+
+
+def _base_algo(grid: Grid) -> str:
+    with open(grid.base) as file:
+        content = yaml.safe_load(file) or {}
+    entries = [content] if _is_flat(grid.base) else [v for v in content.values() if isinstance(v, dict)]
+    algos = {str(entry.get("algo", RUN_DEFAULTS["algo"])).lower() for entry in entries}
+    return str(grid.params.get("algo", algos.pop() if len(algos) == 1 else RUN_DEFAULTS["algo"])).lower()
+
+
+def check_cells(grid: Grid) -> list[Cell]:
+    """
+    Resolve every cell and check what a run would fail on: mixing specs, environments, datasets (each read once,
+    and checked against its environment's spaces as :func:`sb3_road.config.build_model` does).
+
+    :param grid: the grid
+    :return: the cells
+    :raises ValueError: on the first problem, naming the cell, task or value
+    """
+    for module in grid.imports:
+        try:
+            importlib.import_module(module)
+        except ImportError as error:
+            raise ValueError(f"{grid.path}: cannot import {module!r} (from 'imports'): {error}") from error
+    cells = grid.cells()
+    if not cells:
+        raise ValueError(f"{grid.path}: the grid is empty.")
+    checked: set[tuple[str, str, str]] = set()
+    for cell in cells:
+        config = cell.config
+        try:
+            mixing_from_spec(config["mixing"], seed=config["seed"])
+        except ValueError as error:
+            raise ValueError(f"{grid.path}: cell {cell.name}: {error}") from error
+        key = (config["env"], json.dumps(config["env_kwargs"], sort_keys=True), str(config["dataset"]))
+        if key in checked:
+            continue
+        checked.add(key)
+        try:
+            env = make_env_factory(config["env"], config["env_kwargs"])()
+            try:
+                dataset = load_dataset(config["dataset"])
+                dataset.check_spaces(env.observation_space, env.action_space)
+            finally:
+                env.close()
+        except ValueError as error:
+            raise ValueError(
+                f"{grid.path}: task {cell.axes['task']} ({config['env']}, dataset {config['dataset']}): {error}"
+            ) from error
+    return cells
+
+
+# ---------------------------------------------------------------------------------------------- one trial
+def run_trial(spec: dict[str, Any]) -> None:
+    """
+    The Tune trainable: one cell's run, exactly as ``sb3-road train`` runs it (:func:`sb3_road.training.train_run`).
+
+    Each evaluation reports ``eval/normalized_score`` and ``road/mixing_ratio`` to Tune with a checkpoint of the run
+    (a resumable run folder). A trial that Tune restarts after a failure continues from that checkpoint; a trial
+    whose run folder is already complete reports it and trains nothing.
+
+    :param spec: ``{"name", "config", "run_dir", "imports", "num_threads"}``, as :func:`run_sweep` makes it
+    """
+    import tempfile
+
+    import torch as th
+    from ray import tune
+
+    from sb3_road.training import train_run
+
+    th.set_num_threads(int(spec["num_threads"]))
+    for module in spec["imports"]:
+        importlib.import_module(module)
+    run_dir = spec["run_dir"]
+    if is_finished(run_dir):  # published before its worker died, or before the sweep was interrupted
+        tune.report({**final_metrics(run_dir), "done": True})
+        return
+
+    starts, resume_dir = 1, None
+    checkpoint = tune.get_checkpoint()
+    if checkpoint is not None:
+        resume_dir = os.path.join(os.path.dirname(run_dir), f".{os.path.basename(run_dir)}.resume")
+        shutil.rmtree(resume_dir, ignore_errors=True)
+        with checkpoint.as_directory() as folder:
+            shutil.copytree(os.path.join(folder, "run"), resume_dir)
+            with open(os.path.join(folder, "trial.json")) as file:
+                starts = int(json.load(file)["starts"]) + 1
+
+    def report(event: Any) -> None:
+        metrics = {
+            "step": event.step,
+            "eval/normalized_score": event.normalized_score,
+            "road/mixing_ratio": math.nan if event.mixing_ratio is None else event.mixing_ratio,
+            "trial_starts": starts,
+        }
+        if event.step >= event.online_steps:  # the run folder itself is the last word
+            tune.report(metrics)
+            return
+        with tempfile.TemporaryDirectory() as folder:
+            event.save_checkpoint(os.path.join(folder, "run"))
+            with open(os.path.join(folder, "trial.json"), "w") as file:
+                json.dump({"starts": starts, "step": event.step}, file)
+            tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(folder))
+
+    if resume_dir is not None:
+        train_run(resume=resume_dir, progress_bar=False, on_evaluation=report)
+        os.rename(resume_dir, run_dir)
+    else:
+        train_run(spec["config"], out=run_dir, progress_bar=False, on_evaluation=report)
+    with open(os.path.join(run_dir, "trial.json"), "w") as file:
+        json.dump({"starts": starts}, file)
+    tune.report({**final_metrics(run_dir), "trial_starts": starts, "done": True})
+
+
+def is_finished(run_dir: str) -> bool:
+    """:return: whether ``run_dir`` holds a complete run (``train_run`` publishes it whole, ``summary.yml`` last)"""
+    return os.path.isfile(os.path.join(run_dir, "summary.yml")) and os.path.isfile(os.path.join(run_dir, "model.zip"))
+
+
+def final_metrics(run_dir: str) -> dict[str, Any]:
+    """
+    :param run_dir: a finished run folder
+    :return: its final, area-under-curve and best normalized scores, online steps and wall time
+    """
+    from sb3_road.plots import load_run
+
+    with open(os.path.join(run_dir, "summary.yml")) as file:
+        summary = yaml.safe_load(file) or {}
+    steps, scores = load_run(run_dir).scores()
+    return {
+        "final_normalized_score": float(scores[-1]) if len(scores) else math.nan,
+        "auc_normalized_score": area_under_curve(steps, scores),
+        "best_normalized_score": float(np.max(scores)) if len(scores) else math.nan,
+        "online_steps": int(summary.get("online_steps", 0)),
+        "wall_time_s": float(summary.get("wall_time_s", math.nan)),
+    }
+
+
+def area_under_curve(steps: np.ndarray, scores: np.ndarray) -> float:
+    """
+    :param steps: evaluation steps (increasing)
+    :param scores: normalized scores at those steps
+    :return: the area under the score curve divided by its span of steps (the mean score over training,
+        trapezoid rule); the score itself for a single evaluation, NaN for none
+    """
+    if len(scores) == 0:
+        return math.nan
+    if len(scores) == 1 or steps[-1] == steps[0]:
+        return float(scores[-1])
+    trapezoid = getattr(np, "trapezoid", None) or np.trapz
+    return float(trapezoid(scores, steps) / (steps[-1] - steps[0]))
+
+
+# ---------------------------------------------------------------------------------------------- the sweep
+@dataclass
+class SweepResult:
+    """
+    :param out: the sweep's folder
+    :param rows: one row of ``results.csv`` per cell
+    :param tables: the written results tables (``results.csv``, and ``results.parquet`` with pyarrow)
+    :param figures: the figures written (``figures/curves.png``, ``figures/aggregate.png``)
+    """
+
+    out: str
+    rows: list[dict[str, Any]]
+    tables: list[str] = field(default_factory=list)
+    figures: list[str] = field(default_factory=list)
+
+    @property
+    def unfinished(self) -> list[str]:
+        return [row["name"] for row in self.rows if row["status"] != "finished"]
+
+
+def run_sweep(
+    grid_path: str,
+    out: str | None = None,
+    address: str | None = None,
+    num_cpus: int | None = None,
+    cpus_per_trial: float = 1.0,
+    gpus_per_trial: float = 0.0,
+    resume: bool = False,
+    num_threads: int = 1,
+    max_failures: int = 3,
+    figures: bool = True,
+    stream: Any = None,
+) -> SweepResult:
+    """
+    Run every cell of a grid file as a Ray Tune trial, then write ``results.csv`` and the figures.
+
+    :param grid_path: the grid file
+    :param out: the sweep's folder (default ``runs/sweeps/<name>``): ``runs/<cell>/`` (the run folders),
+        ``tune/<name>/`` (Tune's experiment and checkpoints), ``results.csv``, ``figures/``, ``sweep.yml``
+    :param address: a Ray cluster (``auto``, ``HOST:PORT``, ``ray://HOST:PORT``); None starts Ray in this process
+        (when Ray is not already initialized)
+    :param num_cpus: CPUs of the embedded Ray (default: all of this machine's)
+    :param cpus_per_trial: CPUs reserved by each trial
+    :param gpus_per_trial: GPUs reserved by each trial
+    :param resume: continue the sweep in ``out`` (Tune's restore): only the trials that did not finish run
+    :param num_threads: PyTorch threads of each trial
+    :param max_failures: restarts of a trial (from its last checkpoint) before it counts as failed
+    :param figures: draw ``curves`` and ``aggregate`` with ``sb3-road plot`` at the end (needs the ``plots`` extra)
+    :param stream: where the progress lines go (default stdout)
+    :return: the :class:`SweepResult`
+    """
+    stream = stream or sys.stdout
+    grid = load_grid(grid_path)
+    cells = check_cells(grid)
+    if cpus_per_trial <= 0 or gpus_per_trial < 0 or num_threads < 1 or max_failures < 0:
+        raise ValueError("--cpus-per-trial must be > 0, --gpus-per-trial >= 0, --num-threads >= 1, max_failures >= 0.")
+    out = os.path.abspath(out or os.path.join("runs", "sweeps", grid.name))
+    experiment = os.path.join(out, "tune", grid.name)
+    _check_out(out, experiment, cells, resume)
+
+    import ray
+    from ray import tune
+
+    started = _connect(address, num_cpus)
+    try:
+        _check_resources(cpus_per_trial, gpus_per_trial)
+        if not resume:
+            os.makedirs(os.path.join(out, "runs"), exist_ok=True)
+            _write_sweep_file(out, grid, cells, address, cpus_per_trial, gpus_per_trial, num_threads)
+        specs = [
+            {
+                "name": cell.name,
+                "config": cell.config,
+                "run_dir": os.path.join(out, "runs", cell.name),
+                "imports": grid.imports,
+                "num_threads": num_threads,
+            }
+            for cell in cells
+        ]
+        finished = sum(is_finished(spec["run_dir"]) for spec in specs)
+        trainable = tune.with_resources(run_trial, {"cpu": cpus_per_trial, "gpu": gpus_per_trial})
+        if resume:  # Tune's restore: the pending, running and errored trials run, the terminated ones do not
+            print(f"resuming {experiment}: {finished} of {len(cells)} trials finished", file=stream, flush=True)
+            tuner = tune.Tuner.restore(experiment, trainable, resume_unfinished=True, resume_errored=True)
+        else:
+            print(f"{len(cells)} trials -> {out}", file=stream, flush=True)
+            tuner = tune.Tuner(
+                trainable,
+                param_space={"cell": tune.grid_search(specs)},
+                tune_config=tune.TuneConfig(trial_name_creator=_trial_name, trial_dirname_creator=_trial_name),
+                run_config=tune.RunConfig(
+                    name=grid.name,
+                    storage_path=os.path.join(out, "tune"),
+                    failure_config=tune.FailureConfig(max_failures=max_failures),
+                    checkpoint_config=tune.CheckpointConfig(num_to_keep=1),
+                    callbacks=[_progress_callback(len(cells))],
+                    verbose=0,
+                ),
+            )
+        tuner.fit()
+    finally:
+        if started:
+            ray.shutdown()
+    result = SweepResult(out=out, rows=results_rows(grid, cells, out))
+    result.tables = write_results(result.rows, out)
+    if figures and not result.unfinished:
+        result.figures = draw_figures(out, stream)
+    return result
+
+
+def _trial_name(trial: Any) -> str:
+    return str(trial.config["cell"]["name"])
+
+
+def _check_out(out: str, experiment: str, cells: list[Cell], resume: bool) -> None:
+    if not resume:
+        if os.path.isfile(out) or (os.path.isdir(out) and os.listdir(out)):
+            hint = " (it holds a sweep: continue it with --resume)" if os.path.isfile(os.path.join(out, "sweep.yml")) else ""
+            raise ValueError(f"--out {out} already exists and is not empty{hint}; choose another folder.")
+        return
+    from ray import tune
+
+    if not os.path.isfile(os.path.join(out, "sweep.yml")) or not tune.Tuner.can_restore(experiment):
+        raise ValueError(
+            f"--resume: {out} holds no sweep of this grid (no sweep.yml and {experiment}); run it without --resume."
+        )
+    with open(os.path.join(out, "sweep.yml")) as file:
+        saved = [cell["name"] for cell in (yaml.safe_load(file) or {}).get("cells", [])]
+    if saved != [cell.name for cell in cells]:
+        raise ValueError(f"--resume: the grid's cells differ from those of the sweep in {out}; resume it with its own grid.")
+
+
+def _connect(address: str | None, num_cpus: int | None) -> bool:
+    """Connect to Ray (or start it here); :return: whether this call started it"""
+    import logging
+
+    import ray
+
+    if ray.is_initialized():
+        if address is not None or num_cpus is not None:
+            raise ValueError("Ray is already initialized in this process: give neither --address nor --num-cpus.")
+        return False
+    if address is None:
+        ray.init(num_cpus=num_cpus, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False)
+        return True
+    if address != "auto":
+        _check_reachable(address)
+    try:
+        ray.init(address=address, logging_level=logging.WARNING, log_to_driver=False)
+    except (ConnectionError, RuntimeError, ValueError) as error:
+        raise ValueError(
+            f"Cannot connect to the Ray cluster at --address {address}: {' '.join(str(error).split())} "
+            "(start one with `ray start --head`, or leave --address out to run Ray here)."
+        ) from error
+    return True
+
+
+def _check_reachable(address: str, timeout: float = 5.0) -> None:
+    """Fail fast on an address nothing listens at: ``ray.init`` would retry it for minutes."""
+    host_port = address.removeprefix("ray://")
+    host, _, port = host_port.rpartition(":")
+    if not host or not port.isdigit():
+        raise ValueError(f"--address {address}: expected auto, HOST:PORT or ray://HOST:PORT.")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout):
+            pass
+    except OSError as error:
+        raise ValueError(
+            f"Cannot reach the Ray cluster at --address {address} ({error}); start one with `ray start --head` "
+            "and pass the address it prints, or leave --address out to run Ray here."
+        ) from error
+
+
+def _check_resources(cpus_per_trial: float, gpus_per_trial: float) -> None:
+    import ray
+
+    resources = ray.cluster_resources()
+    if gpus_per_trial > 0 and resources.get("GPU", 0) < gpus_per_trial:
+        raise ValueError(
+            f"--gpus-per-trial {gpus_per_trial:g}, but the Ray cluster has {resources.get('GPU', 0):g} GPUs; "
+            "use --gpus-per-trial 0 or a cluster with GPUs."
+        )
+    if resources.get("CPU", 0) < cpus_per_trial:
+        raise ValueError(
+            f"--cpus-per-trial {cpus_per_trial:g}, but the Ray cluster has {resources.get('CPU', 0):g} CPUs; "
+            "no trial could start."
+        )
+
+
+def _write_sweep_file(
+    out: str, grid: Grid, cells: list[Cell], address: str | None, cpus: float, gpus: float, num_threads: int
+) -> None:
+    os.makedirs(out, exist_ok=True)
+    shutil.copyfile(grid.path, os.path.join(out, "grid.yml"))
+    content = {
+        "grid": os.path.abspath(grid.path),
+        "name": grid.name,
+        "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "address": address,
+        "cpus_per_trial": cpus,
+        "gpus_per_trial": gpus,
+        "num_threads": num_threads,
+        "cells": [{"name": cell.name, "axes": cell.axes} for cell in cells],
+    }
+    with open(os.path.join(out, "sweep.yml"), "w") as file:
+        yaml.safe_dump(content, file, sort_keys=False)
+
+
+def _progress_callback(total: int) -> Any:
+    """A Tune callback that prints one line per finished, failed or restarted trial, with the overall count."""
+    from ray import tune
+
+    class SweepProgress(tune.Callback):
+        def __init__(self, total: int) -> None:
+            self.total = total
+
+        @staticmethod
+        def _done(trials: list[Any], trial: Any) -> int:
+            return sum(1 for other in trials if other is not trial and other.status in ("TERMINATED", "ERROR")) + 1
+
+        def on_trial_complete(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
+            last = trial.last_result or {}
+            print(
+                f"[{self._done(trials, trial)}/{self.total}] {_trial_name(trial)}: final "
+                f"{last.get('final_normalized_score', math.nan):.3f}, auc {last.get('auc_normalized_score', math.nan):.3f}, "
+                f"{last.get('wall_time_s', math.nan):.0f} s",
+                flush=True,
+            )
+
+        def on_trial_error(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
+            print(
+                f"[{self._done(trials, trial)}/{self.total}] {_trial_name(trial)}: FAILED, see {trial.error_file}", flush=True
+            )
+
+        def on_trial_recover(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
+            print(f"{_trial_name(trial)}: its worker failed; restarting it from its last checkpoint", flush=True)
+
+    return SweepProgress(total)
+
+
+# ---------------------------------------------------------------------------------------------- results
+def results_rows(grid: Grid, cells: list[Cell], out: str) -> list[dict[str, Any]]:
+    """
+    :return: one row per cell: name, the axes (task with its env and dataset), status, the final, area-under-curve
+        and best normalized scores, online steps, wall time, restarts and the run folder
+    """
+    rows = []
+    for cell in cells:
+        run_dir = os.path.join(out, "runs", cell.name)
+        row: dict[str, Any] = {"name": cell.name, "task": cell.axes["task"], "env": cell.config["env"]}
+        row["dataset"] = str(cell.config["dataset"])
+        for key in ("algo", "mixing", "seed"):
+            row[key] = cell.config[key]
+        for key in grid.axes:
+            if key not in NAMED_AXES:
+                row[key] = _short(cell.axes[key])
+        row.update(dict.fromkeys(RESULT_COLUMNS))
+        if is_finished(run_dir):
+            row.update(final_metrics(run_dir))
+            row["status"] = "finished"
+            row["run_path"] = run_dir
+            trial_file = os.path.join(run_dir, "trial.json")
+            if os.path.isfile(trial_file):
+                with open(trial_file) as file:
+                    row["restarts"] = int(json.load(file)["starts"]) - 1
+        else:
+            row["status"] = "not finished"
+        rows.append(row)
+    return rows
+
+
+def write_results(rows: list[dict[str, Any]], out: str) -> list[str]:
+    """
+    Write ``results.csv``, and ``results.parquet`` when pyarrow is installed.
+
+    :return: the files written
+    """
+    path = os.path.join(out, "results.csv")
+    names = list(rows[0]) if rows else ["name", *RESULT_COLUMNS]
+    with open(path, "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=names)
+        writer.writeheader()
+        writer.writerows([{key: "" if value is None else value for key, value in row.items()} for row in rows])
+    written = [path]
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        return written
+    pq.write_table(pa.Table.from_pylist(rows), os.path.join(out, "results.parquet"))
+    written.append(os.path.join(out, "results.parquet"))
+    return written
+
+
+def draw_figures(out: str, stream: Any) -> list[str]:
+    """
+    Draw ``figures/curves.png`` and ``figures/aggregate.png`` from the run folders with ``sb3-road plot``'s code.
+
+    :return: the figures written (a figure that cannot be drawn is reported on ``stream`` and skipped)
+    """
+    try:
+        from sb3_road.plots import plot
+    except ImportError as error:  # pragma: no cover - plots imports matplotlib lazily
+        print(f"no figures: {error}", file=stream)
+        return []
+    written = []
+    for kind in ("curves", "aggregate"):
+        figure = os.path.join(out, "figures", f"{kind}.png")
+        try:
+            plot([os.path.join(out, "runs")], figure, kind=kind)
+            written.append(figure)
+        except (ImportError, ValueError) as error:
+            print(f"no {kind} figure: {' '.join(str(error).split())}", file=stream)
+    return written
+
+
+def format_summary(result: SweepResult) -> str:
+    """:return: the lines ``sb3-road sweep`` prints at the end"""
+    finished = len(result.rows) - len(result.unfinished)
+    lines = [f"sweep folder   {result.out}", f"trials         {finished} of {len(result.rows)} finished"]
+    if result.unfinished:
+        lines.append(f"not finished   {', '.join(result.unfinished)} (run the same command with --resume)")
+    lines.append(f"results        {' '.join(result.tables)}")
+    if result.figures:
+        lines.append(f"figures        {' '.join(result.figures)}")
+    lines.append(f"run folders    {os.path.join(result.out, 'runs')}/<trial>/")
+    return "\n".join(lines)
