@@ -326,7 +326,7 @@ def check_cells(grid: Grid) -> list[Cell]:
 
 
 # ---------------------------------------------------------------------------------------------- one trial
-def run_trial(spec: dict[str, Any]) -> None:
+def run_trial(trial_config: dict[str, Any]) -> None:
     """
     The Tune trainable: one cell's run, exactly as ``sb3-road train`` runs it (:func:`sb3_road.training.train_run`).
 
@@ -334,7 +334,8 @@ def run_trial(spec: dict[str, Any]) -> None:
     (a resumable run folder). A trial that Tune restarts after a failure continues from that checkpoint; a trial
     whose run folder is already complete reports it and trains nothing.
 
-    :param spec: ``{"name", "config", "run_dir", "imports", "num_threads"}``, as :func:`run_sweep` makes it
+    :param trial_config: Tune's trial configuration, ``{"cell": {"name", "config", "run_dir", "imports",
+        "num_threads"}}`` as :func:`run_sweep` makes it
     """
     import tempfile
 
@@ -343,6 +344,7 @@ def run_trial(spec: dict[str, Any]) -> None:
 
     from sb3_road.training import train_run
 
+    spec = trial_config["cell"]
     th.set_num_threads(int(spec["num_threads"]))
     for module in spec["imports"]:
         importlib.import_module(module)
@@ -486,6 +488,10 @@ def run_sweep(
     experiment = os.path.join(out, "tune", grid.name)
     _check_out(out, experiment, cells, resume)
 
+    # Tune's own progress tables and its warning about frequent experiment snapshots (one per checkpoint, which
+    # is what makes --resume exact) are turned off: the sweep prints one line per trial instead.
+    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
+    os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
     import ray
     from ray import tune
 
@@ -515,7 +521,9 @@ def run_sweep(
             tuner = tune.Tuner(
                 trainable,
                 param_space={"cell": tune.grid_search(specs)},
-                tune_config=tune.TuneConfig(trial_name_creator=_trial_name, trial_dirname_creator=_trial_name),
+                tune_config=tune.TuneConfig(
+                    trial_name_creator=_trial_name, trial_dirname_creator=_trial_name, reuse_actors=True
+                ),
                 run_config=tune.RunConfig(
                     name=grid.name,
                     storage_path=os.path.join(out, "tune"),
