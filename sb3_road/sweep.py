@@ -98,6 +98,8 @@ class Grid:
     :param params: keys set in every cell
     :param tasks: the task entries, each with ``env``, ``name`` and optional ``dataset`` and keys
     :param axes: the other axes, name -> values
+    :param mixing_parameters: the axes that are parameters of the mixing strategy (``c``, ``window``, ...) rather
+        than configuration keys: each value is appended to the cell's mixing spec (``road:c=0.5``)
     """
 
     path: str
@@ -107,6 +109,7 @@ class Grid:
     params: dict[str, Any] = field(default_factory=dict)
     tasks: list[dict[str, Any]] = field(default_factory=list)
     axes: dict[str, list[Any]] = field(default_factory=dict)
+    mixing_parameters: list[str] = field(default_factory=list)
 
     @property
     def axis_names(self) -> list[str]:
@@ -125,21 +128,29 @@ class Grid:
                 axes = {"task": task["name"], **dict(zip(names, values))}
                 overrides = copy.deepcopy(self.params)
                 overrides.update({k: copy.deepcopy(v) for k, v in task.items() if k not in ("env", "name")})
-                overrides.update(copy.deepcopy(dict(zip(names, values))))
+                chosen = dict(zip(names, values))
+                overrides.update({k: copy.deepcopy(v) for k, v in chosen.items() if k not in self.mixing_parameters})
+                for key in self.mixing_parameters:  # ``c: [0.5, 1]`` with ``mixing: road`` runs ``road:c=0.5``, ...
+                    spec = overrides.get("mixing") or _base_value(self.base, task["env"], "mixing")
+                    overrides["mixing"] = f"{spec}:{key}={_spec_value(chosen[key])}"
                 overrides["task"] = task["name"]
-                name = cell_name(axes)
+                if "mixing" in overrides:
+                    axes["mixing"] = overrides["mixing"]
+                named = {k: v for k, v in axes.items() if k not in self.mixing_parameters}
                 try:
                     config = resolve_config(self.base, overrides, task["env"])
                 except ValueError as error:
-                    raise ValueError(f"{self.path}: cell {name}: {error}") from error
-                cells.append(Cell(name=name, axes=axes, config=config))
+                    raise ValueError(f"{self.path}: cell {cell_name(named)}: {error}") from error
+                named.update({key: config[key] for key in ("algo", "mixing", "seed")})
+                cells.append(Cell(name=cell_name(named), axes=axes, config=config))
         return cells
 
 
 def cell_name(axes: dict[str, Any]) -> str:
     """
     :param axes: the value of each axis
-    :return: a file-safe name such as ``door-cloned-calql-road-s0`` (other axes as ``key=value``)
+    :return: a file-safe name such as ``door-cloned-calql-road-s0`` (task, algo, mixing, other axes as
+        ``key=value``, seed)
     """
     parts = [str(axes["task"])]
     parts += [str(axes[key]) for key in ("algo", "mixing") if key in axes]
@@ -148,6 +159,14 @@ def cell_name(axes: dict[str, Any]) -> str:
         parts.append(f"s{axes['seed']}")
     name = "-".join(parts)
     return "".join(char if char.isalnum() or char in "-_.=" else "_" for char in name)
+
+
+def _spec_value(value: Any) -> str:
+    return ",".join(str(v) for v in value) if isinstance(value, (list, tuple)) else str(value)
+
+
+def _base_value(base: str, env_id: str, key: str) -> Any:
+    return resolve_config(base, None, env_id)[key]
 
 
 def _short(value: Any) -> str:
@@ -229,6 +248,7 @@ def _task_entry(path: str, value: Any) -> dict[str, Any]:
     if not isinstance(entry, dict) or not entry.get("env"):
         raise ValueError(f"{path}: a task is an env id or a mapping with 'env' (and 'dataset'), not {value!r}.")
     entry = dict(entry)
+    entry["name_given"] = bool(entry.get("name"))
     entry["name"] = task_name(entry)
     return entry
 
@@ -247,20 +267,35 @@ def _check_axes(grid: Grid) -> None:
     allowed = set(RUN_DEFAULTS) | {"replay_buffer_kwargs"}
     for algo in algos:
         allowed |= algorithm_arguments(algorithm_class(algo))
+    from sb3_road.mixing import STRATEGIES, _strategy_parameters
+
+    strategy_parameters = set().union(*(_strategy_parameters(cls) for cls in STRATEGIES.values())) - {"seed"}
     for axis in grid.axes:
-        if axis not in allowed:
+        if axis not in allowed and axis in strategy_parameters:
+            grid.mixing_parameters.append(axis)
+        elif axis not in allowed:
+            known = [*NAMED_AXES, *allowed, *strategy_parameters]
             raise ValueError(
-                f"{grid.path}: unknown axis {axis!r}{_suggest(axis, [*NAMED_AXES, *allowed])}; an axis is task, algo, "
-                "mixing, seed or a configuration key."
+                f"{grid.path}: unknown axis {axis!r}{_suggest(axis, known)}; an axis is task, algo, mixing, seed, a "
+                "configuration key or a parameter of the mixing strategy (c, window, ...)."
             )
         if axis in ("env", "dataset"):
             raise ValueError(f"{grid.path}: give {axis!r} inside the 'task' axis ({{env: ..., dataset: ...}}).")
     for task in grid.tasks:
         for key in task:
-            if key not in TASK_KEYS and key not in allowed:
+            if key not in (*TASK_KEYS, "name_given") and key not in allowed:
                 raise ValueError(
                     f"{grid.path}: task {task['name']}: unknown key {key!r}{_suggest(key, [*TASK_KEYS, *allowed])}."
                 )
+    for task in grid.tasks:
+        if "dataset" not in task and not task.get("name_given"):  # named after the dataset the base config gives it
+            try:
+                dataset = resolve_config(grid.base, dict(grid.params), task["env"]).get("dataset")
+            except ValueError as error:
+                raise ValueError(f"{grid.path}: task {task['env']}: {error}") from error
+            if isinstance(dataset, str):
+                task["name"] = task_name({"env": task["env"], "dataset": dataset})
+        task.pop("name_given", None)
     names = [task["name"] for task in grid.tasks]
     duplicates = sorted({name for name in names if names.count(name) > 1})
     if duplicates:

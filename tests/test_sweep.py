@@ -1,0 +1,267 @@
+"""`sb3-road sweep`: grid files, their checks, and real Ray Tune sweeps of tiny Cal-QL runs on PointEnv."""
+
+import csv
+import json
+import os
+import signal
+import threading
+import time
+
+import pytest
+import yaml
+from tests.conftest import POINT_ENV_ID, make_point_dataset
+
+from sb3_road.cli import main
+from sb3_road.config import resolve_config
+from sb3_road.sweep import area_under_curve, load_grid, run_sweep
+
+ray = pytest.importorskip("ray")
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RUN_FILES = {"config.yml", "progress.csv", "mixing_history.csv", "mixing_state.json", "model.zip", "summary.yml"}
+
+BASE = {
+    "env": POINT_ENV_ID,
+    "algo": "calql",
+    "offline_steps": 20,
+    "online_steps": 200,
+    "eval_every": 50,
+    "eval_episodes": 2,
+    "batch_size": 16,
+    "cql_n_actions": 2,
+    "learning_starts": 0,
+    "policy_kwargs": {"net_arch": {"pi": [16, 16], "qf": [16, 16]}},
+    "mixing_kwargs": {"update_every_steps": 50, "reward": "return"},
+}
+
+
+@pytest.fixture
+def grid_dir(tmp_path):
+    """A folder with two PointEnv datasets, a flat base config and a function that writes grid files."""
+    make_point_dataset(n_episodes=10).to_npz(str(tmp_path / "point-a.npz"))
+    make_point_dataset(n_episodes=10, seed=1).to_npz(str(tmp_path / "point-b.npz"))
+    (tmp_path / "base.yml").write_text(yaml.safe_dump({**BASE, "dataset": str(tmp_path / "point-a.npz")}))
+
+    def write(axes, name="grid.yml", **keys):
+        content = {"base": "base.yml", "imports": ["tests.conftest"], "axes": axes, **keys}
+        path = tmp_path / name
+        path.write_text(yaml.safe_dump(content, sort_keys=False))
+        return str(path)
+
+    write.dir = tmp_path
+    return write
+
+
+def two_tasks(tmp_path):
+    return [
+        {"env": POINT_ENV_ID, "dataset": str(tmp_path / "point-a.npz")},
+        {"env": POINT_ENV_ID, "dataset": str(tmp_path / "point-b.npz"), "online_steps": 100},
+    ]
+
+
+# ---------------------------------------------------------------------------------------------- grid files
+def test_cells_are_the_configurations_of_single_runs(grid_dir):
+    path = grid_dir({"task": two_tasks(grid_dir.dir), "c": [0.5, 1], "mixing": ["road"], "seed": [0, 1], "gamma": [0.9]})
+    grid = load_grid(path)
+    cells = grid.cells()
+    assert len(cells) == 2 * 2 * 2
+    names = [cell.name for cell in cells]
+    assert len(set(names)) == len(names)
+    assert names[0] == "point-a-calql-road_c=0.5-gamma=0.9-s0" and names[-1] == "point-b-calql-road_c=1-gamma=0.9-s1"
+    assert [cell.config["mixing"] for cell in cells[:2]] == ["road:c=0.5", "road:c=0.5"]
+    for cell in cells:
+        # the same function and the same overrides as `sb3-road train base.yml --env ... --mixing ... -p ...`
+        task = next(t for t in two_tasks(grid_dir.dir) if t["dataset"].endswith(f"{cell.axes['task']}.npz"))
+        overrides = {**{k: v for k, v in task.items() if k != "env"}, "mixing": cell.axes["mixing"]}
+        overrides.update(seed=cell.axes["seed"], gamma=0.9, task=cell.axes["task"])
+        assert cell.config["mixing"] in ("road:c=0.5", "road:c=1") and cell.config["gamma"] == 0.9
+        assert cell.config == resolve_config(str(grid_dir.dir / "base.yml"), overrides, POINT_ENV_ID)
+    assert {cell.config["online_steps"] for cell in cells if cell.axes["task"] == "point-b"} == {100}
+    assert {cell.config["online_steps"] for cell in cells if cell.axes["task"] == "point-a"} == {200}
+
+
+def test_task_names_and_a_grid_without_task_axis(grid_dir):
+    path = grid_dir({"mixing": ["buffer"]}, name="one.yml")
+    (cell,) = load_grid(path).cells()
+    assert cell.axes["task"] == "point-a" and cell.config["dataset"] == str(grid_dir.dir / "point-a.npz")
+    from sb3_road.sweep import task_name
+
+    assert task_name({"env": "x", "dataset": "D4RL/antmaze/large-diverse-v1"}) == "antmaze-large-diverse"
+    assert task_name({"env": "x", "dataset": "sb3_road/door-cloned-low-v0"}) == "door-cloned-low"
+
+
+def test_area_under_curve():
+    import numpy as np
+
+    assert area_under_curve(np.array([0, 50, 100]), np.array([0.0, 1.0, 1.0])) == pytest.approx(0.75)
+    assert area_under_curve(np.array([0]), np.array([0.4])) == pytest.approx(0.4)
+
+
+def _bad_grids(tmp_path):
+    good_task = {"env": POINT_ENV_ID, "dataset": str(tmp_path / "point-a.npz")}
+    return {
+        "unknown axis": ({"task": [good_task], "mixng": ["road"]}, "unknown axis 'mixng' (did you mean 'mixing'?)"),
+        "axis the spec lacks": ({"task": [good_task], "mixing": ["fixed:0.5"], "c": [1]}, "Bad mixing spec 'fixed:0.5:c=1'"),
+        "unknown value": ({"task": [good_task], "algo": ["calqll"]}, "Unknown algorithm 'calqll'"),
+        "bad mixing spec": ({"task": [good_task], "mixing": ["fixed:2.0"]}, "Bad mixing spec 'fixed:2.0'"),
+        "unknown env": ({"task": [{"env": "sb3_road/Nowhere-v0"}]}, "Unknown environment 'sb3_road/Nowhere-v0'"),
+        "unknown dataset": (
+            {"task": [{"env": POINT_ENV_ID, "dataset": str(tmp_path / "missing.npz")}]},
+            "missing.npz",
+        ),
+        "empty grid": ({"task": [good_task], "seed": []}, "the grid is empty"),
+        "unknown task key": ({"task": [{**good_task, "datset": "x"}]}, "unknown key 'datset' (did you mean 'dataset'?)"),
+    }
+
+
+@pytest.mark.parametrize("case", ["unknown axis", "axis the spec lacks", "unknown value", "bad mixing spec", "unknown env", "unknown dataset",
+                                  "empty grid", "unknown task key"])  # fmt: skip
+def test_bad_grids_fail_before_any_trial(grid_dir, capsys, case):
+    axes, message = _bad_grids(grid_dir.dir)[case]
+    out = grid_dir.dir / "out"
+    assert main(["sweep", grid_dir(axes), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("sb3-road sweep: error:") and "\n" not in err
+    assert message in err
+    assert not out.exists()  # nothing started
+
+
+def test_unreachable_address_fails_fast(grid_dir, capsys):
+    path = grid_dir({"mixing": ["road"]})
+    start = time.time()
+    assert main(["sweep", path, "--address", "127.0.0.1:1", "--out", str(grid_dir.dir / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "Cannot reach the Ray cluster at --address 127.0.0.1:1" in err and "\n" not in err
+    assert time.time() - start < 10
+    assert not (grid_dir.dir / "out").exists()
+
+
+# ---------------------------------------------------------------------------------------------- real Ray sweeps
+@pytest.fixture(scope="module")
+def ray_cluster():
+    """One embedded Ray for the module's sweeps; its workers find this checkout (tests.conftest registers PointEnv)."""
+    saved = os.environ.get("PYTHONPATH")
+    os.environ["PYTHONPATH"] = os.pathsep.join([REPO, *([saved] if saved else [])])
+    os.environ["OMP_NUM_THREADS"] = "1"
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        yield
+    finally:
+        ray.shutdown()
+        if saved is None:
+            os.environ.pop("PYTHONPATH", None)
+        else:
+            os.environ["PYTHONPATH"] = saved
+
+
+def _read_rows(path):
+    with open(path, newline="") as file:
+        return list(csv.DictReader(file))
+
+
+def _eval_steps(run_dir):
+    return [int(float(row["time/total_timesteps"])) for row in _read_rows(os.path.join(run_dir, "progress.csv"))
+            if row.get("eval/mean_reward")]  # fmt: skip
+
+
+def _tune_trial_dir(out, grid_name, trial):
+    return os.path.join(out, "tune", grid_name, trial)
+
+
+def _interrupt_when(condition, timeout=300.0):
+    """SIGINT this process (Tune stops the sweep gracefully) once ``condition()`` holds."""
+
+    def watch():
+        end = time.time() + timeout
+        while time.time() < end:
+            if condition():
+                os.kill(os.getpid(), signal.SIGINT)
+                return
+            time.sleep(0.2)
+
+    thread = threading.Thread(target=watch, daemon=True)
+    thread.start()
+    return thread
+
+
+@pytest.mark.xdist_group("ray")
+def test_gpus_per_trial_without_gpu(ray_cluster, grid_dir, capsys):
+    out = grid_dir.dir / "out"
+    assert main(["sweep", grid_dir({"mixing": ["road"]}), "--gpus-per-trial", "1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--gpus-per-trial 1, but the Ray cluster has 0 GPUs" in err and "\n" not in err
+    assert not (out / "runs").exists()
+
+
+@pytest.mark.xdist_group("ray")
+def test_sweep_interrupted_and_resumed(ray_cluster, grid_dir, capsys):
+    path = grid_dir({"task": two_tasks(grid_dir.dir)[:1], "mixing": ["road", "fixed:0.5", "buffer"]}, name="resume.yml")
+    out = str(grid_dir.dir / "sweep")
+    runs = os.path.join(out, "runs")
+    first_name = "point-a-calql-road-s0"
+    # one trial at a time; interrupt once the first one is complete
+    _interrupt_when(lambda: os.path.isfile(os.path.join(runs, first_name, "summary.yml")))
+    first = run_sweep(path, out=out, cpus_per_trial=2, figures=False)
+    assert first_name not in first.unfinished and first.unfinished, first.rows
+    stamp = os.stat(os.path.join(runs, first_name, "summary.yml")).st_mtime_ns
+    assert main(["sweep", path, "--out", out]) == 2  # a sweep is there: refused without --resume
+    assert "continue it with --resume" in capsys.readouterr().err
+
+    second = run_sweep(path, out=out, resume=True, cpus_per_trial=2)
+    printed = capsys.readouterr().out
+    assert not second.unfinished
+    assert os.stat(os.path.join(runs, first_name, "summary.yml")).st_mtime_ns == stamp  # never run again
+    assert f"{first_name}:" not in printed  # only the remaining trials ran
+    rows = _read_rows(os.path.join(out, "results.csv"))
+    assert [row["name"] for row in rows] == [f"point-a-calql-{m}-s0" for m in ("road", "fixed_0.5", "buffer")]
+    cells = load_grid(path).cells()
+    for row, cell in zip(rows, cells):
+        run_dir = row["run_path"]
+        assert row["status"] == "finished" and RUN_FILES <= set(os.listdir(run_dir))
+        assert yaml.safe_load(open(os.path.join(run_dir, "config.yml"))) == cell.config  # noqa: SIM115
+        assert _eval_steps(run_dir) == [0, 50, 100, 150, 200]
+        assert 0.0 <= float(row["final_normalized_score"]) <= 1.0 and 0.0 <= float(row["auc_normalized_score"]) <= 1.0
+        assert float(row["wall_time_s"]) > 0
+    assert os.path.isfile(os.path.join(out, "results.parquet"))
+    assert {"curves.png", "curves.csv", "aggregate.png", "aggregate.csv"} <= set(os.listdir(os.path.join(out, "figures")))
+    # Tune was told the scores as the runs went
+    for name in ("point-a-calql-road-s0", "point-a-calql-fixed_0.5-s0"):
+        with open(os.path.join(_tune_trial_dir(out, "resume", name), "result.json")) as file:
+            results = [json.loads(line) for line in file if line.strip()]
+        assert any("eval/normalized_score" in result and "road/mixing_ratio" in result for result in results)
+
+
+@pytest.mark.xdist_group("ray")
+def test_killed_worker_restarts_from_its_checkpoint(ray_cluster, grid_dir):
+    path = grid_dir({"task": two_tasks(grid_dir.dir)[:1], "mixing": ["road", "fixed:0.5"]}, name="fault.yml",
+                    params={"online_steps": 400, "eval_every": 100})  # fmt: skip
+    out = str(grid_dir.dir / "sweep")
+    victim = "point-a-calql-road-s0"
+    killed = []
+
+    def kill_after_first_checkpoint():
+        trial_dir = _tune_trial_dir(out, "fault", victim)
+        end = time.time() + 300
+        while time.time() < end and not killed:
+            if os.path.isdir(trial_dir) and any(name.startswith("checkpoint_") for name in os.listdir(trial_dir)):
+                with open(os.path.join(trial_dir, "result.json")) as file:
+                    results = [json.loads(line) for line in file if line.strip()]
+                if results and results[-1].get("step", 400) < 300:
+                    os.kill(results[-1]["pid"], signal.SIGKILL)
+                    killed.append(results[-1]["step"])
+                    return
+            time.sleep(0.05)
+
+    thread = threading.Thread(target=kill_after_first_checkpoint, daemon=True)
+    thread.start()
+    result = run_sweep(path, out=out, figures=False)
+    thread.join(timeout=1)
+    assert killed, "the worker was not killed mid-run"
+    assert not result.unfinished
+    rows = {row["name"]: row for row in result.rows}
+    assert rows[victim]["restarts"] == 1 and rows["point-a-calql-fixed_0.5-s0"]["restarts"] == 0
+    run_dir = rows[victim]["run_path"]
+    assert _eval_steps(run_dir) == [0, 100, 200, 300, 400]  # each evaluation once: nothing before the checkpoint ran again
+    summary = yaml.safe_load(open(os.path.join(run_dir, "summary.yml")))  # noqa: SIM115
+    assert summary["online_steps"] == 400 and summary["offline_steps"] == 20  # pre-training not repeated
+    assert len(os.listdir(os.path.join(out, "runs"))) == 2
