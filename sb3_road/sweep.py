@@ -26,6 +26,7 @@ Ray is imported only inside the functions that run the sweep: ``import sb3_road`
 
 import copy
 import csv
+import glob
 import importlib
 import itertools
 import json
@@ -388,6 +389,11 @@ def run_trial(trial_config: dict[str, Any]) -> None:
         tune.report({**final_metrics(run_dir), "done": True})
         return
 
+    # a worker killed mid-run leaves its staging folder behind; this trial is the only writer of this name
+    for stale in glob.glob(
+        os.path.join(glob.escape(os.path.dirname(run_dir)), f".{glob.escape(os.path.basename(run_dir))}.tmp-*")
+    ):
+        shutil.rmtree(stale, ignore_errors=True)
     starts, resume_dir = 1, None
     checkpoint = tune.get_checkpoint()
     if checkpoint is not None:

@@ -6,6 +6,7 @@ import os
 import signal
 import threading
 import time
+from pathlib import Path
 
 import pytest
 import yaml
@@ -97,6 +98,12 @@ def test_area_under_curve():
     assert area_under_curve(np.array([0]), np.array([0.4])) == pytest.approx(0.4)
 
 
+BAD_GRID_CASES = [
+    "unknown axis", "axis the spec lacks", "unknown value", "bad mixing spec", "unknown env", "unknown dataset",
+    "empty grid", "unknown task key",
+]  # fmt: skip
+
+
 def _bad_grids(tmp_path):
     good_task = {"env": POINT_ENV_ID, "dataset": str(tmp_path / "point-a.npz")}
     return {
@@ -114,8 +121,7 @@ def _bad_grids(tmp_path):
     }
 
 
-@pytest.mark.parametrize("case", ["unknown axis", "axis the spec lacks", "unknown value", "bad mixing spec", "unknown env", "unknown dataset",
-                                  "empty grid", "unknown task key"])  # fmt: skip
+@pytest.mark.parametrize("case", BAD_GRID_CASES)
 def test_bad_grids_fail_before_any_trial(grid_dir, capsys, case):
     axes, message = _bad_grids(grid_dir.dir)[case]
     out = grid_dir.dir / "out"
@@ -217,8 +223,9 @@ def test_sweep_interrupted_and_resumed(ray_cluster, grid_dir, capsys):
     cells = load_grid(path).cells()
     for row, cell in zip(rows, cells):
         run_dir = row["run_path"]
-        assert row["status"] == "finished" and RUN_FILES <= set(os.listdir(run_dir))
-        assert yaml.safe_load(open(os.path.join(run_dir, "config.yml"))) == cell.config  # noqa: SIM115
+        expected = RUN_FILES - ({"mixing_state.json"} if row["mixing"] == "buffer" else set())  # no strategy, no state
+        assert row["status"] == "finished" and expected <= set(os.listdir(run_dir))
+        assert yaml.safe_load(Path(run_dir, "config.yml").read_text()) == cell.config
         assert _eval_steps(run_dir) == [0, 50, 100, 150, 200]
         assert 0.0 <= float(row["final_normalized_score"]) <= 1.0 and 0.0 <= float(row["auc_normalized_score"]) <= 1.0
         assert float(row["wall_time_s"]) > 0
@@ -262,6 +269,6 @@ def test_killed_worker_restarts_from_its_checkpoint(ray_cluster, grid_dir):
     assert rows[victim]["restarts"] == 1 and rows["point-a-calql-fixed_0.5-s0"]["restarts"] == 0
     run_dir = rows[victim]["run_path"]
     assert _eval_steps(run_dir) == [0, 100, 200, 300, 400]  # each evaluation once: nothing before the checkpoint ran again
-    summary = yaml.safe_load(open(os.path.join(run_dir, "summary.yml")))  # noqa: SIM115
+    summary = yaml.safe_load(Path(run_dir, "summary.yml").read_text())
     assert summary["online_steps"] == 400 and summary["offline_steps"] == 20  # pre-training not repeated
     assert len(os.listdir(os.path.join(out, "runs"))) == 2
