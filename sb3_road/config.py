@@ -360,8 +360,25 @@ def resolve_config(
         base["env"] = env_id
     if "callback" in base:
         _read_zoo_callbacks(base)  # so that --mixing replaces the file's spec instead of clashing with it
+    if base.get("replay_buffer_kwargs") and {"dataset", "offline_fraction"} & set(overrides or {}):
+        _lift_buffer_keys(base)  # so that --dataset replaces the file's dataset instead of clashing with it
     base.update(overrides or {})
     return normalize_config(base)
+
+
+def _lift_buffer_keys(config: dict[str, Any]) -> None:
+    """Move ``dataset`` and ``offline_fraction`` out of rl-zoo3's ``replay_buffer_kwargs`` into run keys."""
+    buffer_kwargs = config["replay_buffer_kwargs"]
+    if isinstance(buffer_kwargs, str):
+        buffer_kwargs = _restricted_eval(buffer_kwargs, "replay_buffer_kwargs")
+    buffer_kwargs = dict(buffer_kwargs)
+    for key in ("dataset", "offline_fraction"):
+        if key in buffer_kwargs:
+            value = buffer_kwargs.pop(key)
+            if key in config and config[key] != value:
+                raise ValueError(f"{key!r} is given twice, as {config[key]!r} and in replay_buffer_kwargs as {value!r}.")
+            config[key] = value
+    config["replay_buffer_kwargs"] = buffer_kwargs
 
 
 # ---------------------------------------------------------------------------------------------- building

@@ -226,3 +226,13 @@ def test_keys_the_algorithm_does_not_take_are_unknown():
     assert "cql_lagrange" in accepted and "policy_kwargs" in accepted
     # SAC's arguments that CQL's constructor does not forward
     assert not {"n_steps", "use_sde", "sde_sample_freq", "optimize_memory_usage"} & accepted
+
+
+def test_a_dataset_option_replaces_the_zoo_files_dataset():
+    # `sb3-road train calql.yml --env ... --dataset ...` and the tasks of `sb3-road sweep` give the dataset apart
+    full = os.path.join(ZOO_DIR, "calql.yml")
+    play = resolve_config(full, {"dataset": "D4RL/antmaze/large-play-v1"}, "sb3_road/AntMaze-Large-Eval-v0")
+    assert play["dataset"] == "D4RL/antmaze/large-play-v1" and play["offline_fraction"] == 0.5
+    kitchen = resolve_config(full, {"dataset": "D4RL/kitchen/mixed-v2", "offline_fraction": 0.3}, "sb3_road/kitchen-v0")
+    assert (kitchen["dataset"], kitchen["offline_fraction"]) == ("D4RL/kitchen/mixed-v2", 0.3)
+    assert kitchen["replay_buffer_kwargs"] == {"timeout_bootstrap": True}  # the other buffer arguments are kept
