@@ -91,6 +91,23 @@ def test_task_names_and_a_grid_without_task_axis(grid_dir):
     assert task_name({"env": "x", "dataset": "sb3_road/door-cloned-low-v0"}) == "door-cloned-low"
 
 
+@pytest.mark.parametrize("name, n_cells, algo", [("paper-fig3-calql", 280, "calql"), ("paper-fig4-cql", 280, "cql"),
+                                                  ("study-cpu", 330, "calql")])  # fmt: skip
+def test_experiment_grid_files_resolve(name, n_cells, algo):
+    # their datasets are not in the test's Minari store: the cells resolve, the datasets are checked by the sweep
+    cells = load_grid(os.path.join(REPO, "zoo_configs", "experiments", f"{name}.yml")).cells()
+    assert len(cells) == n_cells and len({cell.name for cell in cells}) == n_cells
+    assert {cell.config["algo"] for cell in cells} == {algo}
+    assert {cell.config["mixing"] for cell in cells} >= {"fixed:0.0", "fixed:0.5", "buffer", "decreasing", "uniform", "road"}
+    steps = {(cell.config["dataset"], cell.config["offline_steps"], cell.config["online_steps"]) for cell in cells}
+    if name.startswith("paper"):  # Appendix A's step counts
+        assert ("D4RL/antmaze/large-play-v1", 1_000_000, 1_000_000) in steps
+        assert ("D4RL/kitchen/mixed-v2", 500_000, 1_250_000) in steps
+        assert ("sb3_road/door-cloned-v0", 20_000, 1_000_000) in steps
+    else:
+        assert {dataset for dataset, _, _ in steps} >= {"sb3_road/door-cloned-low-v0", "sb3_road/pointmaze-large-diverse-v0"}
+
+
 def test_area_under_curve():
     import numpy as np
 

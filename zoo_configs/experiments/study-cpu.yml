@@ -1,0 +1,24 @@
+# The study's CPU grid (issue 10): Cal-QL on the six local tasks, the paper's baselines, ROAD as printed (`road`)
+# and ROAD with UCB1's logarithmic bonus (`road:bonus=ucb1`), 5 seeds: 6 x 11 x 5 = 330 runs.
+# The step counts and network sizes are zoo_configs/calql-cpu.yml's; the study's protocol sets its own in `params`.
+# The datasets are made here first:
+#   sb3-road collect pointmaze-medium-diverse pointmaze-large-diverse door-cloned relocate-cloned pen-cloned door-cloned-low
+#   sb3-road sweep zoo_configs/experiments/study-cpu.yml            # embedded Ray on this machine's cores
+# Results: runs/sweeps/study-cpu/{results.csv,figures/,runs/<trial>/}.
+base: ../calql-cpu.yml
+name: study-cpu
+params:
+  eval_every: 500
+  eval_episodes: 20
+axes:
+  task:
+    - {env: sb3_road/PointMaze-Medium-Eval-v0, dataset: sb3_road/pointmaze-medium-diverse-v0}
+    - {env: sb3_road/PointMaze-Large-Eval-v0, dataset: sb3_road/pointmaze-large-diverse-v0}
+    - {env: sb3_road/door-binary-v0, dataset: sb3_road/door-cloned-v0}
+    - {env: sb3_road/relocate-binary-v0, dataset: sb3_road/relocate-cloned-v0}
+    - {env: sb3_road/pen-binary-v0, dataset: sb3_road/pen-cloned-v0}
+    - {env: sb3_road/door-binary-v0, dataset: sb3_road/door-cloned-low-v0}
+  algo: [calql]  # the protocol adds CQL on two tasks (a second grid file, base ../cql-cpu.yml)
+  mixing: [fixed:0.0, fixed:0.1, fixed:0.2, fixed:0.3, fixed:0.4, fixed:0.5, buffer, decreasing, uniform, road,
+           "road:bonus=ucb1"]
+  seed: [0, 1, 2, 3, 4]
