@@ -360,6 +360,9 @@ def resolve_config(
         base["env"] = env_id
     if "callback" in base:
         _read_zoo_callbacks(base)  # so that --mixing replaces the file's spec instead of clashing with it
+    for zoo_key, key in ZOO_ALIASES.items():  # so that --online-steps replaces the file's n_timesteps
+        if zoo_key in base and key not in base:
+            base[key] = base.pop(zoo_key)
     if base.get("replay_buffer_kwargs") and {"dataset", "offline_fraction"} & set(overrides or {}):
         _lift_buffer_keys(base)  # so that --dataset replaces the file's dataset instead of clashing with it
     base.update(overrides or {})

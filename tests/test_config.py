@@ -236,3 +236,8 @@ def test_a_dataset_option_replaces_the_zoo_files_dataset():
     kitchen = resolve_config(full, {"dataset": "D4RL/kitchen/mixed-v2", "offline_fraction": 0.3}, "sb3_road/kitchen-v0")
     assert (kitchen["dataset"], kitchen["offline_fraction"]) == ("D4RL/kitchen/mixed-v2", 0.3)
     assert kitchen["replay_buffer_kwargs"] == {"timeout_bootstrap": True}  # the other buffer arguments are kept
+
+
+def test_an_online_steps_option_replaces_the_zoo_files_n_timesteps():
+    config = resolve_config(os.path.join(ZOO_DIR, "calql-cpu.yml"), {"online_steps": 600}, "sb3_road/door-binary-v0")
+    assert config["online_steps"] == 600
