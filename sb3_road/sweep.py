@@ -112,11 +112,6 @@ class Grid:
     axes: dict[str, list[Any]] = field(default_factory=dict)
     mixing_parameters: list[str] = field(default_factory=list)
 
-    @property
-    def axis_names(self) -> list[str]:
-        """:return: ``task`` and the other axes, in the order of the cells' names"""
-        return ["task", *self.axes]
-
     def cells(self) -> list[Cell]:
         """
         :return: every cell, resolved (task-major, then algo, mixing, other axes, seed)
@@ -336,6 +331,10 @@ def check_cells(grid: Grid) -> list[Cell]:
     cells = grid.cells()
     if not cells:
         raise ValueError(f"{grid.path}: the grid is empty.")
+    names = [cell.name for cell in cells]
+    twice = sorted({name for name in names if names.count(name) > 1})
+    if twice:
+        raise ValueError(f"{grid.path}: two cells are both named {twice[0]!r}; give the tasks or the values distinct names.")
     checked: set[tuple[str, str, str]] = set()
     for cell in cells:
         config = cell.config
