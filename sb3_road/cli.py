@@ -20,6 +20,8 @@ from collections.abc import Sequence
 from typing import Any
 
 EXIT_BAD_INPUT = 2
+#: a guard stopped the run (divergence, a failing environment, a full disk); its last checkpoint is kept
+EXIT_STOPPED = 3
 
 
 class BadInput(ValueError):
@@ -73,7 +75,21 @@ def _add_train_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--eval-every", type=int, default=None, metavar="N", help="environment steps between evaluations")
     parser.add_argument("--eval-episodes", type=int, default=None, metavar="N", help="episodes per evaluation")
     parser.add_argument("--out", default=None, metavar="DIR", help="run folder (default runs/<env>-<algo>-<mixing>-s<seed>)")
-    parser.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR")
+    parser.add_argument(
+        "--resume", default=None, metavar="DIR", help="continue the run in DIR (after a kill: from its last checkpoint)"
+    )
+    parser.add_argument("--force", action="store_true", help="with --resume: accept a changed configuration")
+    parser.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=None,
+        metavar="N",
+        help="checkpoint every N steps (default auto: 20000 for runs of 100000 steps or more, else 0 = only at the end)",
+    )
+    parser.add_argument(
+        "--deterministic", action="store_true", default=None, help="deterministic torch algorithms and one thread"
+    )
+    parser.add_argument("--max-q", type=float, default=None, metavar="Q", help="stop when a logged Q-value exceeds Q")
     parser.add_argument(
         "-p", "--param", action="append", default=[], metavar="key=value", help="set any config key (repeatable)"
     )
@@ -85,7 +101,8 @@ def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
     from sb3_road.config import parse_overrides
 
     overrides = parse_overrides(args.param)
-    for key in ("algo", "dataset", "mixing", "offline_steps", "online_steps", "seed", "eval_every", "eval_episodes", "device"):
+    keys = ("algo", "dataset", "mixing", "offline_steps", "online_steps", "seed", "eval_every", "eval_episodes", "device")
+    for key in (*keys, "checkpoint_every", "deterministic", "max_q"):
         value = getattr(args, key)
         if value is not None:
             overrides[key] = value
@@ -115,7 +132,7 @@ def _run_train(args: argparse.Namespace) -> int:
     if args.resume is not None:
         if args.config is not None or args.env is not None:
             raise BadInput("--resume reads the run's own config.yml: give no CONFIG.yml and no --env.")
-        result = train_run(overrides=overrides, resume=args.resume, progress_bar=not args.no_progress)
+        result = train_run(overrides=overrides, resume=args.resume, force=args.force, progress_bar=not args.no_progress)
     else:
         if args.config is None and args.env is None:
             raise BadInput("Give a CONFIG.yml or --env ID (and --dataset ID|PATH); see `sb3-road train --help`.")
@@ -208,6 +225,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     :param argv: arguments (None: ``sys.argv[1:]``)
     :return: exit code (2 for bad input)
     """
+    from sb3_road.common.guards import TrainingStopped
+
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "handler", None) is None:
@@ -220,8 +239,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             traceback.print_exc()
         print(f"sb3-road {args.command}: error: {_one_line(error)}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except TrainingStopped as error:
+        if getattr(args, "debug", False):
+            traceback.print_exc()
+        print(f"sb3-road {args.command}: stopped: {_one_line(error)}", file=sys.stderr)
+        return EXIT_STOPPED
     except KeyboardInterrupt:
-        print(f"sb3-road {args.command}: interrupted; nothing was written to the output folder.", file=sys.stderr)
+        hint = "; continue the run with `sb3-road train --resume DIR`" if args.command == "train" else ""
+        print(f"sb3-road {args.command}: interrupted{hint}.", file=sys.stderr)
         return 130
 
 

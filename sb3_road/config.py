@@ -12,6 +12,7 @@ import copy
 import difflib
 import importlib
 import inspect
+import math
 import os
 import warnings
 from dataclasses import dataclass, field
@@ -46,11 +47,16 @@ RUN_DEFAULTS: dict[str, Any] = {
     "device": "auto",
     "eval_every": 5_000,  # environment steps between two evaluations (0: only at the end of each phase)
     "eval_episodes": 10,
-    "checkpoint_every": 0,  # environment steps between two checkpoints in checkpoints/ (0: none)
+    "checkpoint_every": "auto",  # steps between two checkpoints in checkpoints/ (0: none; auto: see AUTO_CHECKPOINT)
+    "deterministic": False,  # deterministic torch algorithms and one thread (same seed: same run, resumed or not)
+    "max_q": None,  # stop when |a logged Q-value statistic| exceeds this (None: no bound)
     "env_kwargs": {},
     "policy": "MlpPolicy",
     "label": None,  # the method's name in plots (default: the mixing spec)
 }
+
+#: ``checkpoint_every: auto``: (every, minimum offline + online steps of a run that gets checkpoints at all).
+AUTO_CHECKPOINT = (20_000, 100_000)
 
 #: Keys of rl-zoo3's format that are translated into run keys (rl-zoo3 name -> ours).
 ZOO_ALIASES = {"n_timesteps": "online_steps"}
@@ -291,6 +297,11 @@ def normalize_config(config: dict[str, Any]) -> dict[str, Any]:
             raise ValueError(f"The key {key!r} is set by the run itself; remove it from the configuration.")
         if key not in allowed:
             raise ValueError(f"Unknown configuration key {key!r}{_suggest(key, allowed)} for algorithm {config['algo']!r}.")
+    if config["checkpoint_every"] == "auto":
+        every, minimum = AUTO_CHECKPOINT
+        steps = [config[key] for key in ("offline_steps", "online_steps")]
+        long_run = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in steps) and sum(steps) >= minimum
+        config["checkpoint_every"] = every if long_run else 0
     for key in ("offline_steps", "online_steps", "eval_every", "eval_episodes", "checkpoint_every", "seed"):
         value = config[key]
         if isinstance(value, float) and value.is_integer():
@@ -307,6 +318,11 @@ def normalize_config(config: dict[str, Any]) -> dict[str, Any]:
         )
     if config["device"] not in ("cpu", "cuda", "auto") and not str(config["device"]).startswith("cuda:"):
         raise ValueError(f"device must be cpu, cuda or auto, not {config['device']!r}.")
+    if not isinstance(config["deterministic"], bool):
+        raise ValueError(f"'deterministic' must be true or false, got {config['deterministic']!r}.")
+    max_q = config["max_q"]
+    if max_q is not None and (isinstance(max_q, bool) or not isinstance(max_q, (int, float)) or not 0 < max_q < math.inf):
+        raise ValueError(f"'max_q' must be a positive number (or null for no bound), got {max_q!r}.")
     if config["env"] is None:
         raise ValueError("No environment given: set 'env' in the config or pass --env ID.")
     return config

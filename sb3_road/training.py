@@ -1,38 +1,64 @@
 """
 One offline-to-online run, as ``sb3-road train`` does it: build the model (:func:`sb3_road.config.build_model`),
 pre-train offline, fine-tune online with the mixing strategy, evaluate the normalized score every ``eval_every``
-environment steps, and write the run folder.
+environment steps, checkpoint every ``checkpoint_every`` steps, and write the run folder.
 
-The run folder (see ``docs/cli.md``)::
+The run folder (see ``docs/cli.md`` and ``docs/reliability.md``)::
 
+    RUNNING               present while the run is not finished (pid, host, start time)
     config.yml            the fully resolved configuration (env, algo, dataset, mixing, seed, hyper-parameters)
     progress.csv          SB3's CSV logger: time/total_timesteps, eval/normalized_score, road/mixing_ratio, train/...
     mixing_history.csv    step,m,reward: one row per choice of the mixing strategy
-    mixing_state.json     the strategy's whole state (for --resume)
-    model.zip             the final model; checkpoints/ holds the intermediate ones (checkpoint_every)
+    checkpoints/ckpt-*/   the last complete checkpoint (sb3_road.common.checkpoints), for --resume
+    mixing_state.json     the strategy's whole state at the end
+    model.zip             the final model
     events.out.tfevents.* TensorBoard logs
-    summary.yml           the numbers of the final summary
+    summary.yml           the numbers of the final summary, with status: finished
 
-Everything is written into a hidden sibling folder first and renamed into place at the end, so ``--out`` never
-holds a half-written run: a failed or interrupted run leaves ``--out`` as it was.
+The run writes into ``--out`` directly. A run that is killed leaves ``RUNNING`` and its last complete checkpoint;
+``sb3-road train --resume DIR`` (:func:`train_run` with ``resume=DIR``) goes on from there and ends as the
+uninterrupted run would have. Bad input is found before the folder is made, so it leaves nothing behind.
 """
 
 import csv
 import math
 import os
 import shutil
+import socket
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import torch as th
 import yaml
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
-from sb3_road.config import OFFLINE_ALGORITHMS, BuildInfo, build_model
+from sb3_road.common.checkpoints import (
+    CheckpointError,
+    EnvStepError,
+    ResumableEnv,
+    checkpoint_name,
+    checkpoint_size_estimate,
+    dataset_checksum,
+    latest_checkpoint,
+    load_checkpoint,
+    prune_checkpoints,
+    read_manifest,
+    save_checkpoint,
+)
+from sb3_road.common.guards import NonFiniteGuard, TrainingStopped, check_finite_parameters
+from sb3_road.config import OFFLINE_ALGORITHMS, BuildInfo, build_model, make_env_factory, resolve_config
 
 RUN_FILES = ("config.yml", "progress.csv", "model.zip")
+#: The marker of a run that is not finished (written at the start, removed at the end).
+RUNNING = "RUNNING"
+#: The folder of the run's checkpoints.
+CHECKPOINTS = "checkpoints"
+#: Keys a resumed run may change without ``force``.
+RESUMABLE_KEYS = ("online_steps", "eval_every", "eval_episodes", "checkpoint_every", "device")
 
 
 @dataclass
@@ -64,11 +90,6 @@ class RunResult:
         return max(scores) if scores else math.nan
 
 
-def is_run_dir(path: str) -> bool:
-    """:return: whether ``path`` holds a finished run (``config.yml``, ``progress.csv``, ``model.zip``)"""
-    return all(os.path.isfile(os.path.join(path, name)) for name in RUN_FILES)
-
-
 # ---------------------------------------------------------------------------------------------- evaluation
 class Evaluator:
     """
@@ -86,7 +107,7 @@ class Evaluator:
         self.env_id = info.config["env"]
         self.dataset = info.dataset
         self.n_episodes = n_episodes
-        self.env = Monitor(info.make_env())
+        self.env = ResumableEnv(Monitor(info.make_env()))
         self.env.reset(seed=seed + 10_000)
 
     def normalized_score(self, returns: list[float], successes: list[bool | None]) -> float:
@@ -213,69 +234,37 @@ class EvalAndProgressCallback(BaseCallback):
 
 
 # ---------------------------------------------------------------------------------------------- the run folder
+def _replace_atomically(path: str, write: Callable[[Any], None], mode: str = "w") -> None:
+    """Write ``path`` under a temporary name and rename it into place: a reader sees the old or the new file."""
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, mode, newline="" if "b" not in mode else None) as file:
+        write(file)
+        file.flush()
+        os.fsync(file.fileno())
+    os.replace(tmp, path)
+
+
 def _write_yaml(path: str, content: dict[str, Any]) -> None:
-    with open(path, "w") as file:
-        yaml.safe_dump(content, file, sort_keys=True)
+    _replace_atomically(path, lambda file: yaml.safe_dump(content, file, sort_keys=True))
 
 
 def _write_history(path: str, history: list[tuple[int, float, float]]) -> None:
-    with open(path, "w", newline="") as file:
+    def write(file: Any) -> None:
         writer = csv.writer(file)
         writer.writerow(["step", "m", "reward"])
         writer.writerows([int(step), float(m), float(reward)] for step, m, reward in history)
 
-
-def _merge_progress(old_path: str, new_path: str) -> None:
-    """Append the rows of a resumed run's progress.csv to the earlier ones (the column sets may differ)."""
-    tables = []
-    for path in (old_path, new_path):
-        if os.path.isfile(path) and os.path.getsize(path) > 0:
-            with open(path, newline="") as file:
-                reader = csv.DictReader(file)
-                tables.append((reader.fieldnames or [], list(reader)))
-    names: list[str] = []
-    for fieldnames, _ in tables:
-        names += [name for name in fieldnames if name not in names]
-    with open(new_path, "w", newline="") as file:
-        writer = csv.DictWriter(file, fieldnames=names)
-        writer.writeheader()
-        for _, rows in tables:
-            writer.writerows(rows)
+    _replace_atomically(path, write)
 
 
-def _read_evaluations(path: str) -> list[tuple[int, float, float]]:
-    """The ``(step, normalized score, mean return)`` rows of an earlier progress.csv."""
-    evaluations = []
-    with open(path, newline="") as file:
-        for row in csv.DictReader(file):
-            if row.get("eval/mean_reward") not in (None, "") and row.get("time/total_timesteps") not in (None, ""):
-                score = row.get("eval/normalized_score")
-                evaluations.append(
-                    (
-                        int(float(row["time/total_timesteps"])),
-                        float(score) if score else math.nan,
-                        float(row["eval/mean_reward"]),
-                    )
-                )
-    return evaluations
+def is_run_dir(path: str) -> bool:
+    """:return: whether ``path`` holds a finished run (``config.yml``, ``progress.csv``, ``model.zip``, no ``RUNNING``)"""
+    return all(os.path.isfile(os.path.join(path, name)) for name in RUN_FILES) and not is_unfinished_run(path)
 
 
-def _staging_dir(out: str) -> str:
-    parent, name = os.path.split(os.path.abspath(out))
-    os.makedirs(parent, exist_ok=True)
-    return os.path.join(parent, f".{name}.tmp-{os.getpid()}-{int(time.time() * 1000)}")
-
-
-def _publish(staging: str, out: str) -> None:
-    """Move the finished run into place: ``out`` holds either the old content or the new run, never a mix."""
-    out = os.path.abspath(out)
-    if os.path.exists(out):
-        old = f"{staging}.old"
-        os.rename(out, old)
-        os.rename(staging, out)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.rename(staging, out)
+def is_unfinished_run(path: str) -> bool:
+    """:return: whether ``path`` holds a run that started and did not finish (``config.yml`` and ``RUNNING``)"""
+    return os.path.isfile(os.path.join(path, "config.yml")) and os.path.isfile(os.path.join(path, RUNNING))
 
 
 def check_out_dir(out: str) -> None:
@@ -284,20 +273,149 @@ def check_out_dir(out: str) -> None:
     :raises ValueError: when it exists and is not empty
     """
     if os.path.isfile(out) or (os.path.isdir(out) and os.listdir(out)):
-        hint = " (it holds a run: continue it with --resume)" if is_run_dir(out) else ""
+        hint = " (it holds a run: continue it with --resume)" if is_run_dir(out) or is_unfinished_run(out) else ""
         raise ValueError(f"--out {out} already exists and is not empty{hint}; choose another folder.")
 
 
 def check_resume_dir(path: str) -> None:
     """
     :param path: the folder given to ``--resume``
-    :raises ValueError: when it is not a finished run folder
+    :raises ValueError: when it is neither a finished nor an unfinished run folder
     """
     if not os.path.isdir(path):
         raise ValueError(f"--resume {path}: no such folder.")
-    if not is_run_dir(path):
+    if not (is_run_dir(path) or is_unfinished_run(path)):
         missing = [name for name in RUN_FILES if not os.path.isfile(os.path.join(path, name))]
-        raise ValueError(f"--resume {path} is not a run folder: it lacks {', '.join(missing)} (as `sb3-road train` writes).")
+        raise ValueError(
+            f"--resume {path} is not a run folder: it lacks {', '.join(missing)} and has no {RUNNING} marker "
+            "(as `sb3-road train` writes)."
+        )
+
+
+def _remove_dead_staging(out: str) -> None:
+    """Remove the hidden staging folders (``.NAME.tmp-PID-MS``) that earlier versions left when killed."""
+    parent, name = os.path.split(os.path.abspath(out))
+    if not os.path.isdir(parent):
+        return
+    for entry in os.listdir(parent):
+        if entry.startswith(f".{name}.tmp-"):
+            pid = entry[len(name) + 6 :].split("-")[0]
+            if pid.isdigit() and int(pid) != os.getpid():
+                try:
+                    os.kill(int(pid), 0)
+                    continue  # still running
+                except ProcessLookupError:
+                    pass
+                except PermissionError:  # pragma: no cover
+                    continue
+            shutil.rmtree(os.path.join(parent, entry), ignore_errors=True)
+
+
+def _make_out_dir(out: str, model: Any, checkpoint_every: int) -> bool:
+    """
+    Make the run folder and check, before any training, that it can be written and that its disk has room for the
+    checkpoints.
+
+    :return: whether the folder was made here
+    :raises ValueError: when it cannot be written or its disk is too full
+    """
+    made = not os.path.isdir(out)
+    try:
+        os.makedirs(out, exist_ok=True)
+        probe = os.path.join(out, f".write-test-{os.getpid()}")
+        with open(probe, "w") as file:
+            file.write("ok")
+        os.remove(probe)
+    except OSError as error:
+        reason = error.strerror or error
+        raise ValueError(f"--out {out} cannot be written ({reason}); choose a folder you can write to.") from error
+    # the final checkpoint always, and while checkpointing, the new one next to the old one
+    need = checkpoint_size_estimate(model, capacity=True) * (2 if checkpoint_every > 0 else 1) + (64 << 20)
+    free = shutil.disk_usage(out).free
+    if free < need:
+        if made:
+            shutil.rmtree(out, ignore_errors=True)
+        raise ValueError(
+            f"--out {out}: its disk has {free / 2**20:.0f} MiB free, and the run's checkpoints need about "
+            f"{need / 2**20:.0f} MiB; free some space or choose a folder on another disk."
+        )
+    return made
+
+
+class AppendingCSVOutputFormat:
+    """
+    SB3's CSV output, continuing an existing ``progress.csv`` (a resumed run) instead of truncating it. It keeps
+    SB3's behaviour of rewriting the header when new keys appear.
+
+    :param filename: the CSV file
+    """
+
+    def __new__(cls, filename: str):
+        from stable_baselines3.common.logger import CSVOutputFormat
+
+        output = CSVOutputFormat.__new__(CSVOutputFormat)
+        output.separator, output.quotechar = ",", '"'
+        if os.path.isfile(filename) and os.path.getsize(filename) > 0:
+            output.file = open(filename, "r+")
+            output.keys = next(csv.reader([output.file.readline()]))
+            output.file.seek(0, os.SEEK_END)
+        else:
+            output.file = open(filename, "w+")
+            output.keys = []
+        return output
+
+
+def _make_logger(out: str, max_q: float | None) -> Any:
+    from stable_baselines3.common.logger import Logger, make_output_format
+
+    formats: list[Any] = [AppendingCSVOutputFormat(os.path.join(out, "progress.csv"))]
+    try:
+        from torch.utils.tensorboard import SummaryWriter  # noqa: F401
+
+        formats.append(make_output_format("tensorboard", out))
+    except ImportError:
+        warnings.warn("tensorboard is not installed: the run writes progress.csv only (pip install tensorboard).")
+    formats.append(NonFiniteGuard(max_q))  # last: the row that shows the divergence is written first
+    return Logger(folder=out, output_formats=formats)
+
+
+class _Determinism:
+    """``deterministic: true``: deterministic torch algorithms and one thread, for the time of the run."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled
+
+    def __enter__(self) -> "_Determinism":
+        if self.enabled:
+            self._previous = (th.are_deterministic_algorithms_enabled(), th.get_num_threads())
+            os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+            th.use_deterministic_algorithms(True)
+            th.backends.cudnn.benchmark = False
+            th.set_num_threads(1)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.enabled:
+            th.use_deterministic_algorithms(self._previous[0])
+            th.set_num_threads(self._previous[1])
+
+
+class _PeriodicCheckpoint(BaseCallback):
+    """Checkpoint when the online phase crosses a multiple of ``every`` environment steps (at a rollout's start,
+    after the previous ``train()``: the state from which a resumed ``learn()`` goes on exactly)."""
+
+    def __init__(self, every: int, save: Callable[[], Any], last_step: int) -> None:
+        super().__init__(verbose=0)
+        self.every, self.save, self.last_step = every, save, last_step
+
+    def _on_rollout_start(self) -> None:
+        step = int(self.model.num_timesteps)
+        if self.every > 0 and step // self.every > self.last_step // self.every:
+            self.save()
+            self.last_step = step
+
+    def _on_step(self) -> bool:
+        return True
 
 
 # ---------------------------------------------------------------------------------------------- the run
@@ -307,117 +425,177 @@ def train_run(
     env_id: str | None = None,
     out: str = "runs/run",
     resume: str | None = None,
+    force: bool = False,
     progress_bar: bool = True,
     verbose: int = 0,
+    on_checkpoint: "Callable[[str, RunResult], None] | None" = None,
 ) -> RunResult:
     """
-    Pre-train offline, fine-tune online, evaluate, and write the run folder.
+    Pre-train offline, fine-tune online, evaluate, checkpoint, and write the run folder.
 
     :param config: a configuration dict or YAML path (flat or rl-zoo3 layout), or None
     :param overrides: keys that replace the configuration's
     :param env_id: the environment id
     :param out: the run folder (must not exist, or be empty); ignored with ``resume``
-    :param resume: a run folder to continue: its model, mixing state and progress are loaded, and online
-        fine-tuning goes on up to ``online_steps`` (give a larger ``online_steps`` in ``overrides`` to extend it).
-        The online part of the replay buffer starts empty again, as it is not saved.
+    :param resume: a run folder to continue with its own ``config.yml``: an unfinished one (killed, or stopped by a
+        guard) goes on from its last checkpoint (from the start when it has none) and ends as the uninterrupted run
+        would have; a finished one goes on from its final checkpoint up to a larger ``online_steps``.
+    :param force: with ``resume``, accept overrides of keys other than :data:`RESUMABLE_KEYS` (the resumed run is
+        then not the saved run)
     :param progress_bar: show progress bars
     :param verbose: verbosity of the model
+    :param on_checkpoint: called as ``on_checkpoint(checkpoint_folder, result)`` after each checkpoint is complete
+        (for a sweep's trial checkpoints)
     :return: the :class:`RunResult`
     """
     start_time = time.time()
+    finished_before = False
     if resume is not None:
         check_resume_dir(resume)
         out = resume
         with open(os.path.join(resume, "config.yml")) as file:
             saved = yaml.safe_load(file)
-        allowed = {"online_steps", "eval_every", "eval_episodes", "checkpoint_every", "device"}
-        changed = sorted(key for key, value in (overrides or {}).items() if key not in allowed and saved.get(key) != value)
+        changed = sorted(
+            key for key, value in (overrides or {}).items() if key not in RESUMABLE_KEYS and saved.get(key) != value
+        )
+        if changed and not force:
+            raise ValueError(
+                f"--resume continues the saved run; it cannot change {', '.join(changed)} "
+                "(give --force to resume with the new values anyway)."
+            )
         if changed:
-            raise ValueError(f"--resume continues the saved run; it cannot change {', '.join(changed)}.")
+            warnings.warn(f"--force: the resumed run changes {', '.join(changed)}; it is no longer the saved run.")
         config, env_id = saved, None
+        finished_before = is_run_dir(resume)
     else:
         check_out_dir(out)
-
-    staging = _staging_dir(out)
-    if resume is not None:
-        shutil.copytree(resume, staging)
-    else:
-        os.makedirs(staging)
-    try:
-        result = _run_in(staging, config, overrides, env_id, resume is not None, progress_bar, verbose, start_time)
-        _publish(staging, out)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    result.out = os.path.abspath(out)
-    return result
+    resolved = resolve_config(config, overrides, env_id)
+    with _Determinism(bool(resolved["deterministic"])):
+        return _run(resolved, out, resume is not None, finished_before, progress_bar, verbose, on_checkpoint, start_time)
 
 
-def _run_in(
-    staging: str,
-    config: Any,
-    overrides: dict[str, Any] | None,
-    env_id: str | None,
+def _run(
+    resolved: dict[str, Any],
+    out: str,
     resuming: bool,
+    finished_before: bool,
     progress_bar: bool,
     verbose: int,
+    on_checkpoint: "Callable[[str, RunResult], None] | None",
     start_time: float,
 ) -> RunResult:
-    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.logger import Logger
+    from stable_baselines3.common.monitor import Monitor
 
-    model, callbacks, info = build_model(config, overrides, env_id, tensorboard_log=None, verbose=verbose)
+    make_env = make_env_factory(resolved["env"], resolved["env_kwargs"])
+    model, callbacks, info = build_model(resolved, env=ResumableEnv(Monitor(make_env())), verbose=verbose)
     resolved = info.config
     mixing_callback = callbacks[0] if callbacks else None
-    if resuming:
-        model = model.load(os.path.join(staging, "model.zip"), env=model.get_env(), device=resolved["device"])
-        state_path = os.path.join(staging, "mixing_state.json")
-        if mixing_callback is not None and os.path.isfile(state_path):
-            mixing_callback.load_mixing_state(state_path)
-        os.replace(os.path.join(staging, "progress.csv"), os.path.join(staging, "progress.previous.csv"))
-    _write_yaml(os.path.join(staging, "config.yml"), resolved)
-    model.set_logger(configure(staging, _log_formats()))
-
-    result = RunResult(out=staging, config=resolved, dataset_size=len(info.dataset))
-    if resuming:
-        result.evaluations = _read_evaluations(os.path.join(staging, "progress.previous.csv"))
-    evaluator = Evaluator(info, resolved["eval_episodes"], resolved["seed"])
-    try:
-        done_offline = int(getattr(model, "_n_offline_updates", 0))
-        if resolved["algo"] in OFFLINE_ALGORITHMS and done_offline < resolved["offline_steps"]:
-            model.pretrain(resolved["offline_steps"] - done_offline, progress_bar=progress_bar)
-        online_done = int(model.num_timesteps)
-        remaining = resolved["online_steps"] - online_done
-        monitor = EvalAndProgressCallback(evaluator, resolved["eval_every"], max(remaining, 0), result, progress_bar)
-        monitor.init_callback(model)
-        if not resuming:
-            monitor.evaluate()  # the score after offline pre-training, at online step 0
-        if remaining > 0:
-            run_callbacks: list[BaseCallback] = [*callbacks, monitor]
-            if resolved["checkpoint_every"] > 0:
-                run_callbacks.append(
-                    CheckpointCallback(resolved["checkpoint_every"], os.path.join(staging, "checkpoints"), name_prefix="model")
-                )
-            model.learn(remaining, callback=CallbackList(run_callbacks), reset_num_timesteps=not resuming, log_interval=1)
-        elif resuming:
+    if mixing_callback is not None:  # its checks of the buffer and the reward, before any folder is made
+        model.set_logger(Logger(folder=None, output_formats=[]))
+        mixing_callback.init_callback(model)
+    dataset_hash = dataset_checksum(info.dataset)
+    every = int(resolved["checkpoint_every"])
+    checkpoints = os.path.join(out, CHECKPOINTS)
+    checkpoint = latest_checkpoint(checkpoints) if resuming else None
+    if checkpoint is not None:
+        manifest = read_manifest(checkpoint)
+        if finished_before and manifest["num_timesteps"] >= resolved["online_steps"]:
             raise ValueError(
-                f"The run already has {online_done} online steps (online_steps={resolved['online_steps']}): "
+                f"The run already has {manifest['num_timesteps']} online steps (online_steps={resolved['online_steps']}): "
                 "give a larger --online-steps to continue it."
             )
+        if manifest.get("dataset_checksum") != dataset_hash:
+            raise ValueError(
+                f"--resume {out}: the offline dataset {resolved['dataset']!r} changed since the run's checkpoint was "
+                "written (its checksum differs); resume with the dataset the run started with, or start a new run."
+            )
+    elif finished_before:
+        raise ValueError(f"--resume {out}: the run has no checkpoint to continue from ({CHECKPOINTS}/ is empty).")
+
+    _remove_dead_staging(out)
+    _make_out_dir(out, model, every)
+    started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    marker = f"pid {os.getpid()}\nhost {socket.gethostname()}\nstarted {started}\n"
+    _replace_atomically(os.path.join(out, RUNNING), lambda file: file.write(marker))
+    if checkpoint is None and resuming:
+        # killed before its first checkpoint: start again from nothing, in the same folder
+        for name in os.listdir(out):
+            if name not in (RUNNING, "config.yml"):
+                path = os.path.join(out, name)
+                shutil.rmtree(path) if os.path.isdir(path) else os.remove(path)
+    _write_yaml(os.path.join(out, "config.yml"), resolved)
+    for name in ("progress.csv", "mixing_history.csv"):
+        if checkpoint is not None:  # the logs as they stood at the checkpoint: no row lost or written twice
+            source = os.path.join(checkpoint, name)
+            if os.path.isfile(source):
+                _replace_atomically(os.path.join(out, name), lambda file, s=source: file.write(open(s).read()))
+    model.set_logger(_make_logger(out, resolved.get("max_q")))
+
+    result = RunResult(out=os.path.abspath(out), config=resolved, dataset_size=len(info.dataset))
+    evaluator = Evaluator(info, resolved["eval_episodes"], resolved["seed"])
+    run_state: dict[str, Any] = {"start_evaluated": False, "last_eval_step": -1, "last_checkpoint_step": 0, "wall_time": 0.0}
+    if checkpoint is not None:
+        try:
+            restored = load_checkpoint(checkpoint, model, mixing_callback, [evaluator.env], dataset_hash)
+        except (RuntimeError, KeyError) as error:  # e.g. other network sizes after --force
+            raise CheckpointError(
+                f"The checkpoint {checkpoint} does not fit the model of this configuration: {_first_line(error)}"
+            ) from error
+        run_state.update(restored["run_state"])
+        result.evaluations = list(run_state["evaluations"])
+    monitor = EvalAndProgressCallback(evaluator, resolved["eval_every"], 0, result, progress_bar)
+    monitor.init_callback(model)
+    monitor._last_eval_step = run_state["last_eval_step"]
+
+    def save() -> str:
+        return _save_run_checkpoint(
+            out, model, mixing_callback, evaluator, result, run_state, monitor, dataset_hash, start_time, on_checkpoint
+        )
+
+    try:
+        _pretrain(model, resolved, every, save, progress_bar)
+        if not run_state["start_evaluated"]:
+            monitor.evaluate()  # the score after offline pre-training, at online step 0
+            run_state["start_evaluated"] = True
+            if every > 0:
+                save()  # the end of pre-training
+        remaining = resolved["online_steps"] - int(model.num_timesteps)
+        if remaining > 0:
+            monitor.total = remaining
+            periodic = _PeriodicCheckpoint(every, save, run_state["last_checkpoint_step"])
+            fresh = int(model.num_timesteps) == 0 and model._last_obs is None
+            try:
+                run_callbacks = CallbackList([*callbacks, monitor, periodic])
+                model.learn(remaining, callback=run_callbacks, reset_num_timesteps=fresh, log_interval=1)
+            except EnvStepError as error:
+                path = save()
+                raise TrainingStopped(
+                    f"{error} at online step {model.num_timesteps}; a checkpoint was written to {path} before exiting. "
+                    f"Fix the environment, then continue with `sb3-road train --resume {out}`."
+                ) from error
+    except TrainingStopped as error:
+        if not isinstance(error.__cause__, EnvStepError):
+            last = latest_checkpoint(checkpoints)
+            kept = f"the last good checkpoint is {last}" if last else "no checkpoint was written yet"
+            raise type(error)(f"{error}; the run stopped and {kept}.") from error
+        raise
     finally:
         evaluator.close()
-    model.save(os.path.join(staging, "model.zip"))
+
+    result.mixing_history = list(mixing_callback.history) if mixing_callback is not None else []
+    partial = os.path.join(out, f".model-{os.getpid()}.zip")
+    model.save(partial)
+    os.replace(partial, os.path.join(out, "model.zip"))
     if mixing_callback is not None:
-        result.mixing_history = list(mixing_callback.history)
-        mixing_callback.save_mixing_state(os.path.join(staging, "mixing_state.json"))
-    _write_history(os.path.join(staging, "mixing_history.csv"), result.mixing_history)
+        mixing_callback.save_mixing_state(os.path.join(out, "mixing_state.json"))
+    save()  # the final state, so that --resume can extend the run with its replay buffer
     model.logger.close()
-    if resuming:
-        _merge_progress(os.path.join(staging, "progress.previous.csv"), os.path.join(staging, "progress.csv"))
-        os.remove(os.path.join(staging, "progress.previous.csv"))
-    result.wall_time = time.time() - start_time
+    result.wall_time = run_state["wall_time"]
     _write_yaml(
-        os.path.join(staging, "summary.yml"),
+        os.path.join(out, "summary.yml"),
         {
+            "status": "finished",
             "final_normalized_score": _number(result.final_score),
             "best_normalized_score": _number(result.best_score),
             "online_steps": int(model.num_timesteps),
@@ -426,16 +604,87 @@ def _run_in(
             "wall_time_s": round(result.wall_time, 1),
         },
     )
+    os.remove(os.path.join(out, RUNNING))
     return result
 
 
-def _log_formats() -> list[str]:
-    try:
-        from torch.utils.tensorboard import SummaryWriter  # noqa: F401
-    except ImportError:
-        warnings.warn("tensorboard is not installed: the run writes progress.csv only (pip install tensorboard).")
-        return ["csv"]
-    return ["csv", "tensorboard"]
+def _pretrain(model: Any, resolved: dict[str, Any], every: int, save: Callable[[], Any], progress_bar: bool) -> None:
+    """Offline pre-training up to ``offline_steps``, with a checkpoint at every multiple of ``every`` gradient steps."""
+    target = int(resolved["offline_steps"]) if resolved["algo"] in OFFLINE_ALGORITHMS else 0
+    done = int(getattr(model, "_n_offline_updates", 0))
+    if done >= target:
+        return
+    if every <= 0 or (done // every + 1) * every >= target:
+        model.pretrain(target - done, progress_bar=progress_bar)
+        return
+    bar = None
+    if progress_bar:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=target, initial=done, desc="offline pre-training", unit="step", dynamic_ncols=True)
+    while done < target:
+        step = min(target, (done // every + 1) * every)
+        model.pretrain(step - done)  # identical weights to one call: the same gradient steps in the same order
+        if bar is not None:
+            bar.update(step - done)
+        done = step
+        if done < target:
+            save()
+    if bar is not None:
+        bar.close()
+
+
+def _save_run_checkpoint(
+    out: str,
+    model: Any,
+    mixing_callback: Any,
+    evaluator: "Evaluator",
+    result: RunResult,
+    run_state: dict[str, Any],
+    monitor: "EvalAndProgressCallback",
+    dataset_hash: str | None,
+    start_time: float,
+    on_checkpoint: "Callable[[str, RunResult], None] | None",
+) -> str:
+    folder = os.path.join(out, CHECKPOINTS)
+    path = os.path.join(folder, checkpoint_name(getattr(model, "_n_offline_updates", 0), model.num_timesteps))
+    if os.path.isdir(path):
+        return path  # this very state is already saved
+    check_finite_parameters(model)
+    need = int(1.2 * checkpoint_size_estimate(model)) + (16 << 20)
+    free = shutil.disk_usage(out).free
+    if free < need:
+        raise TrainingStopped(
+            f"The disk of {out} has {free / 2**20:.0f} MiB free and the next checkpoint needs about {need / 2**20:.0f} MiB"
+        )
+    history = list(mixing_callback.history) if mixing_callback is not None else []
+    _write_history(os.path.join(out, "mixing_history.csv"), history)
+    now = time.time()
+    run_state.update(
+        evaluations=list(result.evaluations),
+        last_eval_step=int(monitor._last_eval_step),
+        last_checkpoint_step=int(model.num_timesteps),
+        wall_time=run_state["wall_time"] + now - run_state.get("_segment_start", start_time),
+        _segment_start=now,
+    )
+    save_checkpoint(
+        path,
+        model,
+        mixing_callback,
+        eval_envs=[evaluator.env],
+        run_state={key: value for key, value in run_state.items() if key != "_segment_start"},
+        files={name: os.path.join(out, name) for name in ("progress.csv", "mixing_history.csv")},
+        dataset_hash=dataset_hash,
+    )
+    prune_checkpoints(folder, keep=1)
+    if on_checkpoint is not None:
+        on_checkpoint(path, result)
+    return path
+
+
+def _first_line(error: BaseException) -> str:
+    text = str(error).strip().splitlines()
+    return text[0] if text else type(error).__name__
 
 
 def _number(value: float) -> float | None:

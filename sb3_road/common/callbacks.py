@@ -84,6 +84,7 @@ class MixingCallback(BaseCallback):
         arms = strategy.arms or ()
         self._arm_keys = [(f"road/value/{arm:g}", f"road/count/{arm:g}") for arm in arms]
         self._interval_start = -1  # env step at which the interval began; -1 before the first learn()
+        self._resumed = False  # set by load_state_dict(resumed=True): the next learn() continues a checkpoint
 
     # --- wiring -------------------------------------------------------------------------------------------------
 
@@ -118,10 +119,16 @@ class MixingCallback(BaseCallback):
         self._buffer.offline_fraction = self.mixing_ratio
 
     def _on_training_start(self) -> None:
-        # choose() is idempotent between updates: a fresh strategy makes its first choice,
-        # a restored one returns the choice it had made before it was saved
-        self._set_fraction(self.strategy.choose(self._progress()))
-        self.logger.record("road/mixing_ratio", self.mixing_ratio)
+        if self._resumed and self.mixing_ratio is not None:
+            # a checkpoint's state goes on with the fraction in play when it was written (a schedule such as
+            # Decreasing would choose anew from the current progress), and logs nothing the saved run did not
+            self._set_fraction(self.mixing_ratio)
+        else:
+            # choose() is idempotent between updates: a fresh strategy makes its first choice,
+            # a restored one returns the choice it had made before it was saved
+            self._set_fraction(self.strategy.choose(self._progress()))
+            self.logger.record("road/mixing_ratio", self.mixing_ratio)
+        self._resumed = False
         self._one_env = self.training_env.num_envs == 1
         num_timesteps = int(self.model.num_timesteps)
         if self._interval_start < 0 or self._interval_start > num_timesteps:
@@ -209,11 +216,13 @@ class MixingCallback(BaseCallback):
             "update_every_steps": self.update_every_steps,
         }
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
+    def load_state_dict(self, state: dict[str, Any], resumed: bool = False) -> None:
         """
         Restore a state made by :meth:`state_dict`; the next ``learn()`` then goes on as the saved run would.
 
         :param state: the state
+        :param resumed: the next ``learn()`` continues the very step at which the state was saved (a checkpoint
+            of an interrupted run): it keeps the fraction in play instead of asking the strategy again
         """
         for key in ("update_every_episodes", "update_every_steps"):
             if state[key] != getattr(self, key):
@@ -226,6 +235,7 @@ class MixingCallback(BaseCallback):
         self.mixing_ratio = state["mixing_ratio"]
         self._episode_rewards = [float(r) for r in state["episode_rewards"]]
         self._interval_start = state["interval_start"]
+        self._resumed = bool(resumed)
 
     def save_mixing_state(self, path: str | os.PathLike) -> None:
         """
