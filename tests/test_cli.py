@@ -65,7 +65,9 @@ def test_train_writes_the_run_folder(tmp_path, npz_dataset, capsys):
     assert all(float(r["m"]) in (0.1, 0.2, 0.3, 0.4, 0.5) for r in history)
     model = CalQL.load(out / "model.zip", env=PointEnv())
     assert model.num_timesteps == 100 and model._n_offline_updates == 20
-    assert sorted(os.listdir(out / "checkpoints")) == ["model_100_steps.zip", "model_50_steps.zip"]
+    # the last complete checkpoint is kept (the older ones are pruned), and the run is marked finished
+    assert os.listdir(out / "checkpoints") == ["ckpt-0000000020-000000000100"]
+    assert "RUNNING" not in os.listdir(out) and yaml.safe_load((out / "summary.yml").read_text())["status"] == "finished"
 
 
 def test_train_from_an_rl_zoo3_file(tmp_path, npz_dataset, capsys):
@@ -190,8 +192,8 @@ def test_more_bad_input(tmp_path, npz_dataset, capsys):
 
 
 def test_failed_run_leaves_nothing(tmp_path, npz_dataset, capsys):
-    # the dataset has no reference scores: the mixing callback refuses normalized rewards once learn() starts,
-    # after the staging folder was made and pre-training ran
+    # the dataset has no reference scores: the mixing callback refuses normalized rewards; its checks run right
+    # after the model is built, before the run folder is made and before pre-training
     dataset = make_point_dataset(n_episodes=5)
     path = str(tmp_path / "norefs.npz")
     arrays = {name: getattr(dataset, name) for name in ("observations", "actions", "rewards", "terminals", "timeouts")}
@@ -199,8 +201,7 @@ def test_failed_run_leaves_nothing(tmp_path, npz_dataset, capsys):
     out = tmp_path / "runs" / "failed"
     code, err = bad(capsys, [*train_args(path, out), "-p", "mixing_kwargs={reward: normalized_return}"])
     assert code == 2 and "reference scores" in err
-    assert not out.exists()
-    assert os.listdir(tmp_path / "runs") == []
+    assert not out.exists() and not (tmp_path / "runs").exists()
 
 
 @pytest.mark.expensive

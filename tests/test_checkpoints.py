@@ -1,0 +1,137 @@
+import os
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.monitor import Monitor
+from tests.conftest import PointEnv, make_point_dataset
+
+from sb3_road import CalQL, MixedReplayBuffer, OfflineDataset
+from sb3_road.common.callbacks import ROADCallback
+from sb3_road.common.checkpoints import (
+    CheckpointError,
+    ResumableEnv,
+    checkpoint_name,
+    dataset_checksum,
+    latest_checkpoint,
+    list_checkpoints,
+    load_checkpoint,
+    prune_checkpoints,
+    save_checkpoint,
+)
+
+th.set_num_threads(1)
+
+
+def make_model(dataset_path, seed=3):
+    model = CalQL(
+        "MlpPolicy",
+        ResumableEnv(Monitor(PointEnv())),
+        replay_buffer_class=MixedReplayBuffer,
+        replay_buffer_kwargs=dict(dataset=dataset_path),
+        batch_size=16,
+        cql_n_actions=2,
+        learning_starts=50,  # steps 37 to 50 act with the action space's own random generator
+        cql_lagrange=True,  # a Lagrange multiplier and its optimizer to restore
+        policy_kwargs=dict(net_arch=[16, 16]),
+        seed=seed,
+    )
+    callback = ROADCallback(seed=seed, update_every_steps=15, reward="return")
+    return model, callback
+
+
+def weights(model):
+    return {k: v.clone() for k, v in model.policy.state_dict().items()}
+
+
+@pytest.fixture
+def dataset_path(tmp_path):
+    path = str(tmp_path / "point.npz")
+    make_point_dataset(n_episodes=6).to_npz(path)
+    return path
+
+
+def test_resumed_model_continues_bit_for_bit(tmp_path, dataset_path):
+    # an uninterrupted run: pre-train, 37 online steps (mid-episode), checkpoint, 40 more steps
+    model, callback = make_model(dataset_path)
+    model.pretrain(15)
+    model.learn(37, callback=callback)
+    path = save_checkpoint(str(tmp_path / "ckpt"), model, callback, run_state={"note": 1})
+    model.learn(40, callback=callback, reset_num_timesteps=False)
+
+    # a new process would build the same model and load the checkpoint
+    resumed, resumed_callback = make_model(dataset_path, seed=3)
+    np.random.seed(123)  # random states that the checkpoint must replace
+    th.manual_seed(123)
+    restored = load_checkpoint(path, resumed, resumed_callback)
+    assert restored["run_state"] == {"note": 1} and restored["exact_envs"]
+    assert resumed.num_timesteps == 37 and resumed._n_offline_updates == 15 and resumed.replay_buffer.pos == 37
+    resumed.learn(40, callback=resumed_callback, reset_num_timesteps=False)
+
+    expected, got = weights(model), weights(resumed)
+    assert all(th.equal(expected[k], got[k]) for k in expected)
+    assert th.equal(model.log_alpha_prime, resumed.log_alpha_prime)
+    assert model._n_updates == resumed._n_updates and model.num_timesteps == resumed.num_timesteps == 77
+    assert callback.history == resumed_callback.history and len(callback.history) >= 3
+    assert callback.strategy.arm_counts() == resumed_callback.strategy.arm_counts()
+    for name in ("observations", "actions", "rewards", "dones", "mc_returns"):
+        assert np.array_equal(getattr(model.replay_buffer, name)[:77], getattr(resumed.replay_buffer, name)[:77]), name
+
+
+def test_the_checkpoint_refuses_a_changed_dataset(tmp_path, dataset_path):
+    model, callback = make_model(dataset_path)
+    model.learn(20, callback=callback)
+    path = save_checkpoint(str(tmp_path / "ckpt"), model, callback)
+    make_point_dataset(n_episodes=6, seed=1).to_npz(dataset_path)  # the file changes under the run
+    resumed, resumed_callback = make_model(dataset_path)
+    with pytest.raises(CheckpointError, match="dataset changed"):
+        load_checkpoint(path, resumed, resumed_callback)
+    assert dataset_checksum(OfflineDataset.from_npz(dataset_path)) != dataset_checksum(make_point_dataset(n_episodes=6))
+
+
+def test_incomplete_checkpoints_are_never_used_and_are_cleaned_up(tmp_path, dataset_path):
+    model, callback = make_model(dataset_path)
+    model.learn(20, callback=callback)
+    folder = tmp_path / "checkpoints"
+    first = save_checkpoint(str(folder / checkpoint_name(0, 10)), model, callback)
+    second = save_checkpoint(str(folder / checkpoint_name(0, 20)), model, callback)
+    # what a kill leaves: a staging folder of a dead process, and a newer folder without its manifest
+    (folder / ".tmp-ckpt-0000000000-000000000030-999999999").mkdir()
+    (folder / checkpoint_name(0, 40)).mkdir()
+    (folder / checkpoint_name(0, 40) / "model.pt").write_bytes(b"half")
+    assert latest_checkpoint(str(folder)) == second and list_checkpoints(str(folder)) == [first, second]
+    prune_checkpoints(str(folder), keep=1)
+    assert os.listdir(folder) == [os.path.basename(second)]
+    with pytest.raises(CheckpointError, match="already exists"):
+        save_checkpoint(second, model, callback)
+    with pytest.raises(CheckpointError, match="not a complete checkpoint"):
+        load_checkpoint(str(tmp_path), model, callback)
+
+
+@pytest.mark.parametrize("env_id", ["Pendulum-v1", "sb3_road/PointMaze-UMaze-Eval-v0"])
+def test_resumable_env_rebuilds_the_state_by_replay(env_id):
+    if env_id.startswith("sb3_road/"):
+        pytest.importorskip("gymnasium_robotics")
+        import sb3_road.envs  # noqa: F401
+
+    def make():
+        env = gym.make(env_id)
+        if isinstance(env.observation_space, gym.spaces.Dict):
+            env = gym.wrappers.FlattenObservation(env)
+        return ResumableEnv(Monitor(env))
+
+    env, copy = make(), make()
+    env.reset(seed=5)
+    for _ in range(3):  # the second episode starts from the generator as the first left it
+        env.step(env.action_space.sample())
+    env.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(6):
+        env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+    copy.reset(seed=99)
+    copy.restore(env.get_state())
+    action = rng.uniform(-1, 1, env.action_space.shape).astype(np.float32)
+    first, second = env.step(action), copy.step(action)
+    assert np.array_equal(first[0], second[0]) and first[1] == second[1]
+    assert env.env.get_episode_rewards() == [] and env.env.rewards == copy.env.rewards  # Monitor's return rebuilt
