@@ -128,6 +128,81 @@ def algorithm_arguments(cls: type) -> set[str]:
     return names - set(RESERVED)
 
 
+def algorithm_defaults(cls: type) -> dict[str, Any]:
+    """
+    :param cls: an SB3 algorithm class
+    :return: the default value of each constructor argument that has one (as :func:`algorithm_arguments` walks them)
+    """
+    defaults: dict[str, Any] = {}
+    for klass in cls.__mro__:
+        init = klass.__dict__.get("__init__")
+        if init is None:
+            continue
+        parameters = inspect.signature(init).parameters.values()
+        for parameter in parameters:
+            if parameter.default is not parameter.empty:
+                defaults.setdefault(parameter.name, parameter.default)
+        if not any(p.kind == p.VAR_KEYWORD for p in parameters) or klass.__name__ == "BaseAlgorithm":
+            break
+    return defaults
+
+
+#: Lower bounds of numeric algorithm arguments (checked before the model is built, so that a bad value fails at once).
+MINIMUM_VALUES = {"batch_size": 1, "buffer_size": 1, "cql_n_actions": 1, "learning_starts": 0, "target_update_interval": 1}
+#: Arguments that must lie in [0, 1].
+UNIT_INTERVAL = ("gamma", "tau", "cql_temp_min")
+
+
+def check_algorithm_values(cls: type, config: dict[str, Any]) -> None:
+    """
+    Check the type and range of the algorithm arguments of a configuration against the constructor's defaults:
+    an argument whose default is an int must be an integer, one whose default is a float a finite number.
+
+    :param cls: the algorithm class
+    :param config: the configuration
+    :raises ValueError: naming the key, the value and what it should be
+    """
+    defaults = algorithm_defaults(cls)
+    for key, value in config.items():
+        if key not in defaults or key in RUN_DEFAULTS:
+            continue
+        default = defaults[key]
+        example = f"e.g. {key}: {default!r}"
+        if isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise ValueError(f"{key!r} must be true or false, got {value!r}.")
+        elif isinstance(default, int):
+            if key == "train_freq" and isinstance(value, (list, tuple)):
+                continue
+            if isinstance(value, float) and value.is_integer():
+                value = config[key] = int(value)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise ValueError(f"{key!r} must be an integer, got {value!r} ({type(value).__name__}); {example}.")
+        elif isinstance(default, float):
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not math.isfinite(value):
+                raise ValueError(f"{key!r} must be a finite number, got {value!r}; {example}.")
+        else:
+            continue
+        if key in MINIMUM_VALUES and value < MINIMUM_VALUES[key]:
+            raise ValueError(f"{key!r} must be at least {MINIMUM_VALUES[key]}, got {value}; {example}.")
+        if key in UNIT_INTERVAL and not 0 <= value <= 1:
+            raise ValueError(f"{key!r} must be in [0, 1], got {value}; {example}.")
+        if key.endswith("learning_rate") and value <= 0:
+            raise ValueError(f"{key!r} must be positive, got {value}; {example}.")
+        if key == "gradient_steps" and (value == 0 or value < -1):
+            raise ValueError(f"'gradient_steps' must be at least 1, or -1 (as many as env steps), got {value}.")
+
+
+def _check_device(device: str) -> None:
+    import torch as th
+
+    if str(device).startswith("cuda") and not th.cuda.is_available():
+        raise ValueError(
+            f"device {device!r}: CUDA is not available on this machine (torch {th.__version__}, "
+            f"built with CUDA {th.version.cuda or 'none'}); use --device cpu (or auto)."
+        )
+
+
 def _suggest(key: str, known) -> str:
     matches = difflib.get_close_matches(str(key), [str(k) for k in known], n=1, cutoff=0.5)
     return f" (did you mean {matches[0]!r}?)" if matches else ""
@@ -318,6 +393,8 @@ def normalize_config(config: dict[str, Any]) -> dict[str, Any]:
         )
     if config["device"] not in ("cpu", "cuda", "auto") and not str(config["device"]).startswith("cuda:"):
         raise ValueError(f"device must be cpu, cuda or auto, not {config['device']!r}.")
+    _check_device(config["device"])
+    check_algorithm_values(cls, config)
     if not isinstance(config["deterministic"], bool):
         raise ValueError(f"'deterministic' must be true or false, got {config['deterministic']!r}.")
     max_q = config["max_q"]
@@ -492,7 +569,10 @@ def build_model(
     try:
         dataset.check_spaces(observation_space, action_space)
     except ValueError as error:
-        raise ValueError(f"Dataset {resolved['dataset']!r} does not match environment {resolved['env']!r}: {error}") from error
+        detail = _dict_keys_mismatch(getattr(dataset, "source_observation_space", None), env) or str(error)
+        raise ValueError(
+            f"Dataset {resolved['dataset']!r} does not match environment {resolved['env']!r}: {detail}"
+        ) from error
 
     strategy, mode = mixing_from_spec(resolved["mixing"], seed=resolved["seed"])
     buffer_kwargs = dict(resolved.get("replay_buffer_kwargs") or {})
@@ -531,6 +611,28 @@ def build_model(
         make_env=make_env,
     )
     return model, callbacks, info
+
+
+def _dict_keys_mismatch(dataset_space: Any, env: Any) -> str | None:
+    """Name the keys by which a dataset's Dict observations differ from the environment's (before flattening)."""
+    import gymnasium as gym
+
+    wrapper = env
+    while wrapper is not None and not isinstance(wrapper, gym.wrappers.FlattenObservation):
+        wrapper = getattr(wrapper, "env", None)
+    if wrapper is None or not isinstance(dataset_space, gym.spaces.Dict):
+        return None
+    env_keys, dataset_keys = list(wrapper.env.observation_space.spaces), list(dataset_space.spaces)
+    missing = [key for key in env_keys if key not in dataset_keys]
+    extra = [key for key in dataset_keys if key not in env_keys]
+    if not missing and not extra:
+        return None
+    parts = [f"lacks the key{'s' if len(missing) > 1 else ''} {', '.join(map(repr, missing))}"] if missing else []
+    parts += [f"has the extra key{'s' if len(extra) > 1 else ''} {', '.join(map(repr, extra))}"] if extra else []
+    return (
+        f"the dataset's Dict observations {' and '.join(parts)} (the environment's keys: {', '.join(env_keys)}); "
+        "use a dataset recorded with this environment's observations."
+    )
 
 
 def make_mixing_callback(strategy: Any, mixing_kwargs: dict[str, Any] | None = None):

@@ -1,5 +1,6 @@
 """Reading Minari datasets from the local store into flat arrays (minari is imported here only)."""
 
+import json
 import os
 from typing import TYPE_CHECKING, Any
 
@@ -79,6 +80,10 @@ def load_minari_dataset(cls: "type[OfflineDataset]", dataset_id_or_path: str | o
         source = os.path.abspath(source)
     try:
         dataset = _open(source)
+    except json.JSONDecodeError as error:  # a ValueError, but not one of ours
+        raise ValueError(
+            f"Could not read the Minari dataset '{source}': its metadata.json is corrupt ({error}); copy the dataset again."
+        ) from error
     except ValueError:
         raise
     except Exception as error:
@@ -107,7 +112,7 @@ def load_minari_dataset(cls: "type[OfflineDataset]", dataset_id_or_path: str | o
     if not columns["obs"]:
         raise ValueError(f"The Minari dataset '{source}' is empty (0 episodes).")
     metadata = dataset.storage.metadata
-    return cls(
+    offline = cls(
         observations=np.concatenate(columns["obs"]),
         actions=np.concatenate(columns["actions"]),
         rewards=np.concatenate(columns["rewards"]),
@@ -118,3 +123,5 @@ def load_minari_dataset(cls: "type[OfflineDataset]", dataset_id_or_path: str | o
         ref_max_score=metadata.get("ref_max_score"),
         source=source,
     )
+    offline.source_observation_space = observation_space  # to name missing Dict keys when the spaces do not match
+    return offline

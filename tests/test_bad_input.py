@@ -1,0 +1,239 @@
+"""
+The bad-input table of docs/reliability.md: one row per case. Each row runs the command and checks the exit code
+2, a one-line message that names the problem (and, where there is one, the fix), no traceback, and that nothing
+half-written is left behind (no run folder, no hidden staging file, a resumed run folder untouched).
+"""
+
+import os
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from tests.conftest import POINT_ENV_ID, make_point_dataset
+
+from sb3_road.cli import main
+
+th.set_num_threads(1)
+
+TINY = ["-p", "batch_size=16", "-p", "cql_n_actions=2", "-p", "policy_kwargs={net_arch: [16, 16]}"]
+MAZE_ID = "sb3_road/PointMaze-UMaze-Eval-v0"
+
+
+def train(dataset, out, *extra, env=POINT_ENV_ID):
+    return [
+        "train", "--env", env, "--dataset", str(dataset), "--offline-steps", "10", "--online-steps", "40",
+        "--eval-every", "20", "--eval-episodes", "1", "--out", str(out), "--no-progress",
+        "-p", "mixing_kwargs={update_every_steps: 20, reward: return}", *TINY, *extra,
+    ]  # fmt: skip
+
+
+def point_arrays():
+    dataset = make_point_dataset(n_episodes=4)
+    names = ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations")
+    return {name: getattr(dataset, name).copy() for name in names}
+
+
+def write_npz(path, **changes):
+    arrays = point_arrays()
+    arrays.update(changes)
+    np.savez(path, **arrays)
+    return path
+
+
+def write_dict_minari(dataset_id, keys):
+    """A Minari dataset of PointMaze-like Dict observations holding only ``keys``."""
+    pytest.importorskip("minari")
+    from sb3_road.datasets.writer import make_episode, write_minari_dataset
+
+    sizes = {"achieved_goal": 2, "desired_goal": 2, "observation": 4}
+    space = spaces.Dict({key: spaces.Box(-np.inf, np.inf, (sizes[key],), np.float64) for key in keys})
+    steps = 12
+    rng = np.random.default_rng(0)
+    observations = [{key: rng.standard_normal(sizes[key]) for key in keys} for _ in range(steps + 1)]
+    actions = [rng.uniform(-1, 1, 2).astype(np.float32) for _ in range(steps)]
+    episode = make_episode(observations, actions, [0.0] * steps, [False] * steps, [False] * (steps - 1) + [True])
+    action_space = spaces.Box(-1, 1, (2,), np.float32)
+    write_minari_dataset(dataset_id, [episode], space, action_space, 0.0, 1.0, "test data")
+    return dataset_id
+
+
+# the cases: (name, function(tmp_path) -> argv, what the message must say)
+def case_yaml_type(tmp_path):
+    (tmp_path / "c.yml").write_text(f"env: {POINT_ENV_ID}\nbatch_size: abc\n")
+    return ["train", str(tmp_path / "c.yml"), "--dataset", str(write_npz(tmp_path / "d.npz")), "--out", str(tmp_path / "run")]
+
+
+def case_zero_batch(tmp_path):
+    return train(write_npz(tmp_path / "d.npz"), tmp_path / "run", "-p", "batch_size=0")
+
+
+def case_cuda(tmp_path):
+    if th.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    return train(write_npz(tmp_path / "d.npz"), tmp_path / "run", "--device", "cuda")
+
+
+def case_missing_npz(tmp_path):
+    return train(tmp_path / "nowhere.npz", tmp_path / "run")
+
+
+def case_missing_minari(tmp_path):
+    return train("nobody/nothing-v0", tmp_path / "run")
+
+
+def case_other_env(tmp_path):
+    return train(write_npz(tmp_path / "d.npz"), tmp_path / "run", env="Pendulum-v1")
+
+
+def case_truncated_npz(tmp_path):
+    path = write_npz(tmp_path / "d.npz")
+    data = open(path, "rb").read()
+    open(path, "wb").write(data[: len(data) // 2])
+    return train(path, tmp_path / "run")
+
+
+def case_corrupt_hdf5(tmp_path):
+    dataset_id = write_dict_minari("test/corrupt-v0", ["achieved_goal", "desired_goal", "observation"])
+    folder = os.path.join(os.environ["MINARI_DATASETS_PATH"], "test", "corrupt-v0", "data")
+    (name,) = [n for n in os.listdir(folder) if n.endswith(".hdf5")]
+    data = open(os.path.join(folder, name), "rb").read()
+    open(os.path.join(folder, name), "wb").write(data[: len(data) // 3])
+    return train(dataset_id, tmp_path / "run", env=MAZE_ID)
+
+
+def case_corrupt_metadata(tmp_path):
+    dataset_id = write_dict_minari("test/corrupt-metadata-v0", ["achieved_goal", "desired_goal", "observation"])
+    path = os.path.join(os.environ["MINARI_DATASETS_PATH"], "test", "corrupt-metadata-v0", "data", "metadata.json")
+    text = open(path).read()
+    open(path, "w").write(text[: len(text) // 2])
+    return train(dataset_id, tmp_path / "run", env=MAZE_ID)
+
+
+def case_nan_rewards(tmp_path):
+    arrays = point_arrays()
+    rewards = arrays["rewards"].copy()
+    rewards[[3, 7]] = np.nan
+    return train(write_npz(tmp_path / "d.npz", rewards=rewards), tmp_path / "run")
+
+
+def case_actions_out_of_bounds(tmp_path):
+    arrays = point_arrays()
+    actions = arrays["actions"].copy()
+    actions[5] = 4.0
+    return train(write_npz(tmp_path / "d.npz", actions=actions), tmp_path / "run")
+
+
+def case_dict_missing_key(tmp_path):
+    dataset_id = write_dict_minari("test/missing-key-v0", ["achieved_goal", "observation"])
+    return train(dataset_id, tmp_path / "run", env=MAZE_ID)
+
+
+def case_unknown_yaml_key(tmp_path):
+    (tmp_path / "c.yml").write_text(f"env: {POINT_ENV_ID}\ncql_min_q_wieght: 5\n")
+    return ["train", str(tmp_path / "c.yml"), "--dataset", str(write_npz(tmp_path / "d.npz")), "--out", str(tmp_path / "run")]
+
+
+def case_negative_steps(tmp_path):
+    return train(write_npz(tmp_path / "d.npz"), tmp_path / "run", "--online-steps", "-5")
+
+
+def case_arm_outside(tmp_path):
+    return train(write_npz(tmp_path / "d.npz"), tmp_path / "run", "--mixing", "road:arms=0.1,1.5")
+
+
+def case_no_arms(tmp_path):
+    return train(write_npz(tmp_path / "d.npz"), tmp_path / "run", "--mixing", "road:arms=")
+
+
+def case_negative_c(tmp_path):
+    return train(write_npz(tmp_path / "d.npz"), tmp_path / "run", "--mixing", "road:c=-1")
+
+
+def case_resume_not_a_run(tmp_path):
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "a.txt").write_text("x")
+    return ["train", "--resume", str(tmp_path / "notes")]
+
+
+def case_collect_no_data_dir(tmp_path, monkeypatch=None):
+    return ["collect", "door-human", "--no-progress"]
+
+
+def case_collect_existing(tmp_path):
+    pytest.importorskip("minari")
+    write_dict_minari("sb3_road/pointmaze-umaze-play-v0", ["achieved_goal", "desired_goal", "observation"])
+    return ["collect", "pointmaze-umaze-play", "--steps", "50", "--no-progress"]
+
+
+CASES = [
+    ("yaml value of the wrong type", case_yaml_type, "'batch_size' must be an integer, got 'abc'"),
+    ("batch_size 0", case_zero_batch, "'batch_size' must be at least 1, got 0"),
+    ("--device cuda without CUDA", case_cuda, "CUDA is not available"),
+    ("missing .npz dataset", case_missing_npz, "No such dataset file"),
+    ("missing Minari dataset", case_missing_minari, "is not in the local store"),
+    ("dataset of another environment", case_other_env, "does not match environment 'Pendulum-v1'"),
+    ("truncated .npz", case_truncated_npz, "Could not read"),
+    ("truncated hdf5", case_corrupt_hdf5, "corrupt or unreadable"),
+    ("corrupt Minari metadata", case_corrupt_metadata, "metadata.json is corrupt"),
+    ("NaN rewards", case_nan_rewards, "rewards"),
+    ("actions out of bounds", case_actions_out_of_bounds, "outside the action bounds"),
+    ("Dict observations with a missing key", case_dict_missing_key, "lacks the key 'desired_goal'"),
+    ("unknown YAML key", case_unknown_yaml_key, "did you mean 'cql_min_q_weight'"),
+    ("negative step count", case_negative_steps, "'online_steps' must be a non-negative integer"),
+    ("arm outside [0, 1]", case_arm_outside, "must be in [0, 1]"),
+    ("empty arm list", case_no_arms, "`arms` is empty"),
+    ("c < 0", case_negative_c, "must be finite and >= 0"),
+    ("--resume of a folder that is not a run", case_resume_not_a_run, "is not a run folder"),
+    ("collect without --data-dir", case_collect_no_data_dir, "--data-dir"),
+    ("collect of an existing id without --overwrite", case_collect_existing, "--overwrite"),
+]
+
+
+@pytest.fixture
+def local_minari_store(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    return tmp_path / "minari"
+
+
+def listing(root):
+    return sorted(os.path.relpath(os.path.join(d, n), root) for d, dirs, files in os.walk(root) for n in dirs + files)
+
+
+@pytest.mark.parametrize("name, make_argv, message", CASES, ids=[case[0] for case in CASES])
+def test_bad_input_row(tmp_path, local_minari_store, monkeypatch, capsys, name, make_argv, message):
+    if make_argv is case_collect_no_data_dir:
+        import sb3_road.datasets.cli
+
+        monkeypatch.setattr(sb3_road.datasets.cli, "default_data_dir", lambda: None)  # a checkout without the data
+    argv = make_argv(tmp_path)
+    before = listing(tmp_path)
+    code = main(argv)
+    err = capsys.readouterr().err.strip()
+    assert code == 2, err
+    # one line from sb3-road (gymnasium-robotics prints a warning of its own when its Adroit envs are imported)
+    lines = [line for line in err.splitlines() if "AdroitHand" not in line]
+    assert len(lines) == 1 and ": error: " in lines[0] and "Traceback" not in err, err
+    assert message in lines[0], err
+    assert not (tmp_path / "run").exists()
+    # nothing half-written, no staging file (reading the Minari store may create the empty store folder)
+    assert [p for p in listing(tmp_path) if p != "minari"] == [p for p in before if p != "minari"]
+
+
+def test_resume_with_another_config_needs_force(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(train(write_npz(tmp_path / "d.npz"), out, "--checkpoint-every", "20")) == 0
+    capsys.readouterr()
+    before = {name: open(os.path.join(out, name), "rb").read() for name in ("progress.csv", "config.yml")}
+    code = main(["train", "--resume", str(out), "--online-steps", "60", "-p", "learning_rate=1e-3", "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "cannot change learning_rate" in err and "--force" in err and len(err.splitlines()) == 1
+    assert {name: open(os.path.join(out, name), "rb").read() for name in before} == before
+    assert not os.path.exists(out / "RUNNING")
+    argv = ["train", "--resume", str(out), "--online-steps", "60", "-p", "learning_rate=1e-3", "--force", "--no-progress"]
+    with pytest.warns(UserWarning, match="no longer the saved run"):
+        assert main(argv) == 0
+    import yaml
+
+    config = yaml.safe_load((out / "config.yml").read_text())
+    assert config["learning_rate"] == 1e-3 and config["online_steps"] == 60
