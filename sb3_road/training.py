@@ -400,16 +400,20 @@ class _Determinism:
             th.set_num_threads(self._previous[1])
 
 
-class _PeriodicCheckpoint(BaseCallback):
-    """Checkpoint when the online phase crosses a multiple of ``every`` environment steps (at a rollout's start,
-    after the previous ``train()``: the state from which a resumed ``learn()`` goes on exactly)."""
+class _RolloutStartGuard(BaseCallback):
+    """
+    At each rollout's start, after the previous ``train()``: check the statistics it logged (NaN, inf,
+    ``max_q``) before the diverged policy acts, and checkpoint when the online phase crosses a multiple of
+    ``every`` environment steps (the state from which a resumed ``learn()`` goes on exactly).
+    """
 
-    def __init__(self, every: int, save: Callable[[], Any], last_step: int) -> None:
+    def __init__(self, every: int, save: Callable[[], Any], last_step: int, guard: NonFiniteGuard) -> None:
         super().__init__(verbose=0)
-        self.every, self.save, self.last_step = every, save, last_step
+        self.every, self.save, self.last_step, self.guard = every, save, last_step, guard
 
     def _on_rollout_start(self) -> None:
         step = int(self.model.num_timesteps)
+        self.guard.check(self.logger.name_to_value, step)
         if self.every > 0 and step // self.every > self.last_step // self.every:
             self.save()
             self.last_step = step
@@ -563,7 +567,8 @@ def _run(
         remaining = resolved["online_steps"] - int(model.num_timesteps)
         if remaining > 0:
             monitor.total = remaining
-            periodic = _PeriodicCheckpoint(every, save, run_state["last_checkpoint_step"])
+            guard = next(f for f in model.logger.output_formats if isinstance(f, NonFiniteGuard))
+            periodic = _RolloutStartGuard(every, save, run_state["last_checkpoint_step"], guard)
             fresh = int(model.num_timesteps) == 0 and model._last_obs is None
             try:
                 run_callbacks = CallbackList([*callbacks, monitor, periodic])
@@ -578,7 +583,7 @@ def _run(
         if not isinstance(error.__cause__, EnvStepError):
             last = latest_checkpoint(checkpoints)
             kept = f"the last good checkpoint is {last}" if last else "no checkpoint was written yet"
-            raise type(error)(f"{error}; the run stopped and {kept}.") from error
+            error.args = (f"{error}; the run stopped and {kept}.",)
         raise
     finally:
         evaluator.close()

@@ -22,7 +22,7 @@ import yaml
 from tests.conftest import POINT_ENV_ID, make_point_dataset
 
 from sb3_road.cli import main
-from sb3_road.common.checkpoints import latest_checkpoint
+from sb3_road.common.checkpoints import latest_checkpoint, read_manifest
 
 th.set_num_threads(1)
 
@@ -50,7 +50,7 @@ def start(args):
 
 def kill_and_resume(args, out, kills, rng, max_delay):
     """Start the run, SIGKILL it ``kills`` times at random moments after it began, then let it finish."""
-    delays, done = [], 0
+    delays, phases, done = [], [], 0
     proc = start(args)
     while True:
         if done < kills:
@@ -63,11 +63,15 @@ def kill_and_resume(args, out, kills, rng, max_delay):
                 proc.send_signal(signal.SIGKILL)
                 proc.wait()
                 delays.append(round(delay, 2))
+                last = latest_checkpoint(os.path.join(out, "checkpoints"))
+                phases.append("none" if last is None else "online" if read_manifest(last)["num_timesteps"] else "offline")
                 done += 1
                 proc = start(["train", "--resume", str(out), "--no-progress"])
                 continue
         _, err = proc.communicate(timeout=600)
         assert proc.returncode == 0, err.decode()[-2000:]
+        counts = {phase: phases.count(phase) for phase in ("none", "offline", "online")}
+        print(f"\nthe last checkpoint before each kill: {counts} (none: killed before the first checkpoint)")
         return delays
 
 

@@ -1,12 +1,12 @@
 """
 Guards that stop a run that has gone wrong, with a message that says what, where and what to do.
 
-- :class:`NonFiniteGuard` is a logger output (an SB3 ``KVWriter``): at every ``logger.dump`` it reads the values
-  the algorithm logged (``train/critic_loss``, ``train/q_data``, ...) and raises :class:`DivergenceError` on a
-  NaN or an infinity, or on a Q-value statistic above ``max_q``. It reads numbers already on the host (CQL and
-  Cal-QL average each ``train()`` call's statistics with one host synchronisation), so it adds no host sync to the
-  gradient step; it sees the statistics as often as the logs are written (every episode online, every
-  ``log_interval`` gradient steps offline).
+- :class:`NonFiniteGuard` reads the values the algorithm logged (``train/critic_loss``, ``train/q_data``, ...)
+  and raises :class:`DivergenceError` on a NaN or an infinity, or on a Q-value statistic above ``max_q``. As a
+  logger output (an SB3 ``KVWriter``) it sees every dumped row (every ``log_interval`` gradient steps offline);
+  online, :meth:`NonFiniteGuard.check` is also called on the logger's pending values after each ``train()``. It
+  reads numbers already on the host (CQL and Cal-QL average each ``train()`` call's statistics with one host
+  synchronisation), so it adds no host sync to the gradient step.
 - :func:`check_finite_parameters` looks at every weight, once per checkpoint, so that a checkpoint never holds a
   diverged model.
 """
@@ -57,6 +57,14 @@ class NonFiniteGuard(KVWriter):
         self.prefixes = prefixes
 
     def write(self, key_values: dict[str, Any], key_excluded: dict[str, tuple[str, ...]], step: int = 0) -> None:
+        self.check(key_values, step)
+
+    def check(self, key_values: dict[str, Any], step: int) -> None:
+        """
+        :param key_values: logged values (a dumped row, or the logger's values not yet dumped)
+        :param step: the step to name in the message
+        :raises DivergenceError: on the first bad value
+        """
         for key, value in key_values.items():
             if not key.startswith(self.prefixes) or isinstance(value, bool):
                 continue
