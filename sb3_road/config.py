@@ -10,6 +10,7 @@ chosen algorithm (``learning_rate``, ``cql_min_q_weight``, ``policy_kwargs``, ..
 import ast
 import copy
 import difflib
+import functools
 import importlib
 import inspect
 import math
@@ -106,6 +107,7 @@ def algorithm_class(name: str) -> type:
         ) from error
 
 
+@functools.cache
 def algorithm_arguments(cls: type) -> set[str]:
     """
     :param cls: an SB3 algorithm class
@@ -128,6 +130,7 @@ def algorithm_arguments(cls: type) -> set[str]:
     return names - set(RESERVED)
 
 
+@functools.cache
 def algorithm_defaults(cls: type) -> dict[str, Any]:
     """
     :param cls: an SB3 algorithm class
@@ -344,6 +347,8 @@ def normalize_config(config: dict[str, Any]) -> dict[str, Any]:
     for key in ("policy_kwargs", "replay_buffer_kwargs", "env_kwargs", "mixing_kwargs"):
         if isinstance(config.get(key), str):
             config[key] = _restricted_eval(config[key], key)
+        if config.get(key) is not None and not isinstance(config[key], dict):
+            raise ValueError(f"{key!r} must be a mapping of keys to values, got {config[key]!r}; e.g. {key}: {{}}.")
     buffer_class = config.pop("replay_buffer_class", None)
     if buffer_class is not None and getattr(buffer_class, "__name__", buffer_class) != "MixedReplayBuffer":
         raise ValueError(
@@ -411,10 +416,17 @@ def _read_zoo_callbacks(config: dict[str, Any]) -> None:
     if entries is None:
         return
     for entry in entries if isinstance(entries, list) else [entries]:
+        if not (isinstance(entry, str) or (isinstance(entry, dict) and len(entry) == 1)):
+            raise ValueError(
+                f"Each rl-zoo3 callback must be a name or a one-key mapping {{name: {{arguments}}}}, got {entry!r}; "
+                f"e.g. callback: [{ZOO_MIXING_CALLBACK}: {{spec: road}}]."
+            )
         name, kwargs = next(iter(entry.items())) if isinstance(entry, dict) else (entry, {})
         if name != ZOO_MIXING_CALLBACK:
             warnings.warn(f"sb3-road train ignores the rl-zoo3 callback {name!r}; only {ZOO_MIXING_CALLBACK} is read.")
             continue
+        if kwargs is not None and not isinstance(kwargs, dict):
+            raise ValueError(f"The arguments of {name} must be a mapping, got {kwargs!r}; e.g. {{spec: road}}.")
         kwargs = dict(kwargs or {})
         spec = kwargs.pop("spec", "road")
         for key, value in (("mixing", spec), ("mixing_kwargs", kwargs)):
