@@ -292,6 +292,28 @@ def check_resume_dir(path: str) -> None:
         )
 
 
+def _check_not_running(out: str) -> None:
+    """
+    :raises ValueError: when the ``RUNNING`` marker of ``out`` names a process of this host that is still alive
+    """
+    path = os.path.join(out, RUNNING)
+    if not os.path.isfile(path):
+        return
+    with open(path) as file:
+        fields = dict(line.split(" ", 1) for line in file.read().splitlines() if " " in line)
+    pid, host = fields.get("pid", ""), fields.get("host", "")
+    if host.strip() == socket.gethostname() and pid.strip().isdigit() and int(pid) != os.getpid():
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            return
+        except PermissionError:  # pragma: no cover - alive, another user's
+            pass
+        raise ValueError(
+            f"--resume {out}: the run is still running (pid {int(pid)} on this host); stop it first, or wait for it."
+        )
+
+
 def _remove_dead_staging(out: str) -> None:
     """Remove the hidden staging folders (``.NAME.tmp-PID-MS``) that earlier versions left when killed."""
     parent, name = os.path.split(os.path.abspath(out))
@@ -311,7 +333,7 @@ def _remove_dead_staging(out: str) -> None:
             shutil.rmtree(os.path.join(parent, entry), ignore_errors=True)
 
 
-def _make_out_dir(out: str, model: Any, checkpoint_every: int) -> bool:
+def _make_out_dir(out: str, model: Any, checkpoint_every: int, online_steps: int) -> bool:
     """
     Make the run folder and check, before any training, that it can be written and that its disk has room for the
     checkpoints.
@@ -330,7 +352,7 @@ def _make_out_dir(out: str, model: Any, checkpoint_every: int) -> bool:
         reason = error.strerror or error
         raise ValueError(f"--out {out} cannot be written ({reason}); choose a folder you can write to.") from error
     # the final checkpoint always, and while checkpointing, the new one next to the old one
-    need = checkpoint_size_estimate(model, capacity=True) * (2 if checkpoint_every > 0 else 1) + (64 << 20)
+    need = checkpoint_size_estimate(model, rows=online_steps) * (2 if checkpoint_every > 0 else 1) + (64 << 20)
     free = shutil.disk_usage(out).free
     if free < need:
         if made:
@@ -502,6 +524,8 @@ def _run(
     every = int(resolved["checkpoint_every"])
     checkpoints = os.path.join(out, CHECKPOINTS)
     checkpoint = latest_checkpoint(checkpoints) if resuming else None
+    if resuming:
+        _check_not_running(out)
     if checkpoint is not None:
         manifest = read_manifest(checkpoint)
         if finished_before and manifest["num_timesteps"] >= resolved["online_steps"]:
@@ -518,7 +542,7 @@ def _run(
         raise ValueError(f"--resume {out}: the run has no checkpoint to continue from ({CHECKPOINTS}/ is empty).")
 
     _remove_dead_staging(out)
-    _make_out_dir(out, model, every)
+    _make_out_dir(out, model, every, resolved["online_steps"])
     started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     marker = f"pid {os.getpid()}\nhost {socket.gethostname()}\nstarted {started}\n"
     _replace_atomically(os.path.join(out, RUNNING), lambda file: file.write(marker))

@@ -135,3 +135,57 @@ def test_resumable_env_rebuilds_the_state_by_replay(env_id):
     first, second = env.step(action), copy.step(action)
     assert np.array_equal(first[0], second[0]) and first[1] == second[1]
     assert env.env.get_episode_rewards() == [] and env.env.rewards == copy.env.rewards  # Monitor's return rebuilt
+
+
+def tiny_run_config(dataset_path, **changes):
+    from tests.conftest import POINT_ENV_ID
+
+    config = dict(
+        env=POINT_ENV_ID, dataset=dataset_path, offline_steps=10, online_steps=60, eval_every=0, eval_episodes=1,
+        checkpoint_every=20, batch_size=16, cql_n_actions=2, policy_kwargs={"net_arch": [16, 16]},
+        mixing_kwargs={"update_every_steps": 20, "reward": "return"},
+    )  # fmt: skip
+    config.update(changes)
+    return config
+
+
+def test_train_run_reports_each_checkpoint_and_cleans_dead_staging(tmp_path, dataset_path):
+    from sb3_road.training import train_run
+
+    out = tmp_path / "runs" / "run"
+    dead = tmp_path / "runs" / ".run.tmp-999999999-1"  # what an older version left when killed
+    dead.mkdir(parents=True)
+    (dead / "progress.csv").write_text("x")
+    seen = []
+    result = train_run(
+        tiny_run_config(dataset_path),
+        out=str(out),
+        progress_bar=False,
+        on_checkpoint=lambda p, r: seen.append((p, len(r.evaluations))),
+    )
+    names = [os.path.basename(path) for path, _ in seen]
+    # the offline multiple (10 < 20: none), after pre-training, at 20, 40 online steps, and the final one
+    assert names == [checkpoint_name(10, 0), checkpoint_name(10, 20), checkpoint_name(10, 40), checkpoint_name(10, 60)]
+    assert [n for _, n in seen] == [1, 1, 1, 2] and result.out == str(out)
+    assert not dead.exists() and sorted(os.listdir(tmp_path / "runs")) == ["run"]
+    assert os.listdir(out / "checkpoints") == [checkpoint_name(10, 60)]
+
+
+def test_resume_refuses_a_run_that_is_still_running(tmp_path, dataset_path):
+    import socket
+    import subprocess
+
+    from sb3_road.training import RUNNING, train_run
+
+    out = tmp_path / "run"
+    train_run(tiny_run_config(dataset_path, online_steps=20), out=str(out), progress_bar=False)
+    sleeper = subprocess.Popen(["sleep", "30"])
+    try:
+        (out / RUNNING).write_text(f"pid {sleeper.pid}\nhost {socket.gethostname()}\nstarted now\n")
+        with pytest.raises(ValueError, match=f"still running \\(pid {sleeper.pid}"):
+            train_run(resume=str(out), overrides={"online_steps": 40}, progress_bar=False)
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+    result = train_run(resume=str(out), overrides={"online_steps": 40}, progress_bar=False)  # its process is gone
+    assert not (out / RUNNING).exists() and result.evaluations[-1][0] == 40

@@ -331,17 +331,19 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-def checkpoint_size_estimate(model: Any, capacity: bool = False) -> int:
+def checkpoint_size_estimate(model: Any, rows: int | None = None) -> int:
     """
     :param model: an SB3 algorithm
-    :param capacity: estimate the size with a full replay buffer instead of its filled rows
+    :param rows: estimate the size with this many rows in the replay buffer (None: its filled rows)
     :return: about how many bytes a checkpoint of ``model`` takes
     """
     parameters = sum(p.numel() * p.element_size() for p in model.policy.parameters())
     size = 4 * parameters + (1 << 20)  # weights, two Adam moments, target networks, and the small files
     buffer = getattr(model, "replay_buffer", None)
     if isinstance(buffer, ReplayBuffer):
-        rows = buffer.buffer_size if (capacity or buffer.full) else buffer.pos
+        if rows is None:
+            rows = buffer.buffer_size if buffer.full else buffer.pos
+        rows = min(int(rows), buffer.buffer_size)
         for name in BUFFER_FIELDS:
             array = getattr(buffer, name, None)
             if isinstance(array, np.ndarray) and array.shape[:1] == (buffer.buffer_size,):
