@@ -26,7 +26,6 @@ Ray is imported only inside the functions that run the sweep: ``import sb3_road`
 
 import copy
 import csv
-import glob
 import importlib
 import itertools
 import json
@@ -135,6 +134,11 @@ class Grid:
                 named = {k: v for k, v in axes.items() if k not in self.mixing_parameters}
                 try:
                     config = resolve_config(self.base, overrides, task["env"])
+                    if "checkpoint_every" not in overrides and config["checkpoint_every"] == 0 and config["eval_every"]:
+                        # a short run gets no checkpoints by default; a trial checkpoints at each evaluation, so that
+                        # a restart loses at most one evaluation interval
+                        overrides["checkpoint_every"] = config["eval_every"]
+                        config = resolve_config(self.base, overrides, task["env"])
                 except ValueError as error:
                     raise ValueError(f"{self.path}: cell {cell_name(named)}: {error}") from error
                 named.update({key: config[key] for key in ("algo", "mixing", "seed")})
@@ -363,11 +367,14 @@ def check_cells(grid: Grid) -> list[Cell]:
 # ---------------------------------------------------------------------------------------------- one trial
 def run_trial(trial_config: dict[str, Any]) -> None:
     """
-    The Tune trainable: one cell's run, exactly as ``sb3-road train`` runs it (:func:`sb3_road.training.train_run`).
+    The Tune trainable: one cell's run, exactly as ``sb3-road train`` runs it (:func:`sb3_road.training.train_run`),
+    in the run folder ``spec["run_dir"]``.
 
-    Each evaluation reports ``eval/normalized_score`` and ``road/mixing_ratio`` to Tune with a checkpoint of the run
-    (a resumable run folder). A trial that Tune restarts after a failure continues from that checkpoint; a trial
-    whose run folder is already complete reports it and trains nothing.
+    Each evaluation reports ``eval/normalized_score`` and ``road/mixing_ratio`` to Tune. Each run checkpoint
+    (``checkpoints/ckpt-*`` of the run folder, ``sb3_road.common.checkpoints``) is also handed to Tune's checkpoint
+    API. A trial that Tune restarts goes on from the run folder's own last checkpoint (``train_run(resume=...)``), or,
+    when that folder is gone (another node without a shared file system), from Tune's copy of it. A trial whose run
+    folder is finished reports it and trains nothing.
 
     :param trial_config: Tune's trial configuration, ``{"cell": {"name", "config", "run_dir", "imports",
         "num_threads"}}`` as :func:`run_sweep` makes it
@@ -377,61 +384,67 @@ def run_trial(trial_config: dict[str, Any]) -> None:
     import torch as th
     from ray import tune
 
-    from sb3_road.training import train_run
+    from sb3_road.common.checkpoints import latest_checkpoint
+    from sb3_road.training import CHECKPOINTS, RUNNING, is_run_dir, is_unfinished_run, train_run
 
     spec = trial_config["cell"]
     th.set_num_threads(int(spec["num_threads"]))
     for module in spec["imports"]:
         importlib.import_module(module)
     run_dir = spec["run_dir"]
-    if is_finished(run_dir):  # published before its worker died, or before the sweep was interrupted
+    if is_run_dir(run_dir):  # finished before its worker died, or before the sweep was interrupted
         tune.report({**final_metrics(run_dir), "done": True})
         return
 
-    # a worker killed mid-run leaves its staging folder behind; this trial is the only writer of this name
-    for stale in glob.glob(
-        os.path.join(glob.escape(os.path.dirname(run_dir)), f".{glob.escape(os.path.basename(run_dir))}.tmp-*")
-    ):
-        shutil.rmtree(stale, ignore_errors=True)
-    starts, resume_dir = 1, None
+    starts_file = os.path.join(os.path.dirname(run_dir), f".{os.path.basename(run_dir)}.trial.json")
+    starts = 1
+    if os.path.isfile(starts_file):
+        with open(starts_file) as file:
+            starts = int(json.load(file)["starts"]) + 1
     checkpoint = tune.get_checkpoint()
-    if checkpoint is not None:
-        resume_dir = os.path.join(os.path.dirname(run_dir), f".{os.path.basename(run_dir)}.resume")
-        shutil.rmtree(resume_dir, ignore_errors=True)
+    local = latest_checkpoint(os.path.join(run_dir, CHECKPOINTS)) if is_unfinished_run(run_dir) else None
+    if checkpoint is not None and local is None:  # the run folder is not here: rebuild it from Tune's copy
         with checkpoint.as_directory() as folder:
-            shutil.copytree(os.path.join(folder, "run"), resume_dir)
             with open(os.path.join(folder, "trial.json")) as file:
-                starts = int(json.load(file)["starts"]) + 1
-
-    def report(event: Any) -> None:
-        metrics = {
-            "step": event.step,
-            "eval/normalized_score": event.normalized_score,
-            "road/mixing_ratio": math.nan if event.mixing_ratio is None else event.mixing_ratio,
-            "trial_starts": starts,
-        }
-        if event.step >= event.online_steps:  # the run folder itself is the last word
-            tune.report(metrics)
-            return
-        with tempfile.TemporaryDirectory() as folder:
-            event.save_checkpoint(os.path.join(folder, "run"))
-            with open(os.path.join(folder, "trial.json"), "w") as file:
-                json.dump({"starts": starts, "step": event.step}, file)
-            tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(folder))
-
-    if resume_dir is not None:
-        train_run(resume=resume_dir, progress_bar=False, on_evaluation=report)
-        os.rename(resume_dir, run_dir)
-    else:
-        train_run(spec["config"], out=run_dir, progress_bar=False, on_evaluation=report)
-    with open(os.path.join(run_dir, "trial.json"), "w") as file:
+                saved = json.load(file)
+            starts = max(starts, int(saved["starts"]) + 1)
+            shutil.rmtree(run_dir, ignore_errors=True)
+            os.makedirs(os.path.join(run_dir, CHECKPOINTS))
+            shutil.copyfile(os.path.join(folder, "config.yml"), os.path.join(run_dir, "config.yml"))
+            shutil.copytree(os.path.join(folder, saved["checkpoint"]), os.path.join(run_dir, CHECKPOINTS, saved["checkpoint"]))
+            with open(os.path.join(run_dir, RUNNING), "w") as file:
+                file.write("restored from the sweep's Tune checkpoint\n")
+    with open(starts_file, "w") as file:
         json.dump({"starts": starts}, file)
+
+    def on_evaluation(step: int, score: float, mixing_ratio: float | None) -> None:
+        ratio = math.nan if mixing_ratio is None else mixing_ratio
+        tune.report({"step": step, "eval/normalized_score": score, "road/mixing_ratio": ratio, "trial_starts": starts})
+
+    def on_checkpoint(path: str, result: Any) -> None:
+        with tempfile.TemporaryDirectory() as folder:
+            name = os.path.basename(path)
+            shutil.copytree(path, os.path.join(folder, name))
+            shutil.copyfile(os.path.join(run_dir, "config.yml"), os.path.join(folder, "config.yml"))
+            step = result.evaluations[-1][0] if result.evaluations else 0
+            with open(os.path.join(folder, "trial.json"), "w") as file:
+                json.dump({"starts": starts, "checkpoint": name, "step": step}, file)
+            tune.report({"checkpoint": name, "trial_starts": starts}, checkpoint=tune.Checkpoint.from_directory(folder))
+
+    hooks = {"progress_bar": False, "on_checkpoint": on_checkpoint, "on_evaluation": on_evaluation}
+    if is_unfinished_run(run_dir):
+        train_run(resume=run_dir, **hooks)
+    else:
+        train_run(spec["config"], out=run_dir, **hooks)
+    os.replace(starts_file, os.path.join(run_dir, "trial.json"))
     tune.report({**final_metrics(run_dir), "trial_starts": starts, "done": True})
 
 
 def is_finished(run_dir: str) -> bool:
-    """:return: whether ``run_dir`` holds a complete run (``train_run`` publishes it whole, ``summary.yml`` last)"""
-    return os.path.isfile(os.path.join(run_dir, "summary.yml")) and os.path.isfile(os.path.join(run_dir, "model.zip"))
+    """:return: whether ``run_dir`` holds a finished run (:func:`sb3_road.training.is_run_dir`)"""
+    from sb3_road.training import is_run_dir
+
+    return is_run_dir(run_dir)
 
 
 def final_metrics(run_dir: str) -> dict[str, Any]:

@@ -75,6 +75,7 @@ def test_cells_are_the_configurations_of_single_runs(grid_dir):
         task = next(t for t in two_tasks(grid_dir.dir) if t["dataset"].endswith(f"{cell.axes['task']}.npz"))
         overrides = {**{k: v for k, v in task.items() if k != "env"}, "mixing": cell.axes["mixing"]}
         overrides.update(seed=cell.axes["seed"], gamma=0.9, task=cell.axes["task"])
+        overrides["checkpoint_every"] = 50  # a short run: the sweep checkpoints it at each evaluation
         assert cell.config["mixing"] in ("road:c=0.5", "road:c=1") and cell.config["gamma"] == 0.9
         assert cell.config == resolve_config(str(grid_dir.dir / "base.yml"), overrides, POINT_ENV_ID)
     assert {cell.config["online_steps"] for cell in cells if cell.axes["task"] == "point-b"} == {100}
@@ -258,21 +259,24 @@ def test_sweep_interrupted_and_resumed(ray_cluster, grid_dir, capsys):
 @pytest.mark.xdist_group("ray")
 def test_killed_worker_restarts_from_its_checkpoint(ray_cluster, grid_dir):
     path = grid_dir({"task": two_tasks(grid_dir.dir)[:1], "mixing": ["road", "fixed:0.5"]}, name="fault.yml",
-                    params={"online_steps": 400, "eval_every": 100})  # fmt: skip
+                    params={"online_steps": 600, "eval_every": 100})  # fmt: skip
     out = str(grid_dir.dir / "sweep")
     victim = "point-a-calql-road-s0"
     killed = []
 
     def kill_after_first_checkpoint():
         trial_dir = _tune_trial_dir(out, "fault", victim)
+        checkpoints = os.path.join(out, "runs", victim, "checkpoints")
         end = time.time() + 300
         while time.time() < end and not killed:
-            if os.path.isdir(trial_dir) and any(name.startswith("checkpoint_") for name in os.listdir(trial_dir)):
-                with open(os.path.join(trial_dir, "result.json")) as file:
+            result_file = os.path.join(trial_dir, "result.json")
+            if os.path.isdir(checkpoints) and os.listdir(checkpoints) and os.path.isfile(result_file):
+                with open(result_file) as file:
                     results = [json.loads(line) for line in file if line.strip()]
-                if results and results[-1].get("step", 400) < 300:
+                steps = [result["step"] for result in results if "step" in result]
+                if steps and not results[-1].get("done") and steps[-1] <= 300:
                     os.kill(results[-1]["pid"], signal.SIGKILL)
-                    killed.append(results[-1]["step"])
+                    killed.append(steps[-1])
                     return
             time.sleep(0.05)
 
@@ -285,7 +289,11 @@ def test_killed_worker_restarts_from_its_checkpoint(ray_cluster, grid_dir):
     rows = {row["name"]: row for row in result.rows}
     assert rows[victim]["restarts"] == 1 and rows["point-a-calql-fixed_0.5-s0"]["restarts"] == 0
     run_dir = rows[victim]["run_path"]
-    assert _eval_steps(run_dir) == [0, 100, 200, 300, 400]  # each evaluation once: nothing before the checkpoint ran again
+    assert _eval_steps(run_dir) == [0, 100, 200, 300, 400, 500, 600]  # each evaluation once
     summary = yaml.safe_load(Path(run_dir, "summary.yml").read_text())
-    assert summary["online_steps"] == 400 and summary["offline_steps"] == 20  # pre-training not repeated
-    assert len(os.listdir(os.path.join(out, "runs"))) == 2
+    assert summary["online_steps"] == 600 and summary["offline_steps"] == 20
+    assert sorted(os.listdir(os.path.join(out, "runs"))) == ["point-a-calql-fixed_0.5-s0", victim]
+    with open(os.path.join(_tune_trial_dir(out, "fault", victim), "result.json")) as file:
+        reported = [json.loads(line) for line in file if line.strip()]
+    after = [result["step"] for result in reported if result.get("trial_starts") == 2 and "step" in result]
+    assert after and min(after) > 0 and after[-1] == 600  # the restart went on from a checkpoint, not from step 0
