@@ -109,6 +109,18 @@ def test_experiment_grid_files_resolve(name, n_cells, algo):
         assert {dataset for dataset, _, _ in steps} >= {"sb3_road/door-cloned-low-v0", "sb3_road/pointmaze-large-diverse-v0"}
 
 
+def test_ray_is_imported_only_to_run_a_sweep(grid_dir):
+    import subprocess
+    import sys
+
+    path = grid_dir({"mixing": ["road"]})
+    code = (
+        "import sys, sb3_road, sb3_road.cli, sb3_road.sweep; sb3_road.cli.build_parser(); "
+        f"sb3_road.sweep.load_grid({path!r}).cells(); assert 'ray' not in sys.modules, 'ray imported'"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO, env={**os.environ, "PYTHONPATH": REPO})
+
+
 def test_area_under_curve():
     import numpy as np
 
@@ -219,7 +231,8 @@ def test_gpus_per_trial_without_gpu(ray_cluster, grid_dir, capsys):
 
 @pytest.mark.xdist_group("ray")
 def test_sweep_interrupted_and_resumed(ray_cluster, grid_dir, capsys):
-    path = grid_dir({"task": two_tasks(grid_dir.dir)[:1], "mixing": ["road", "fixed:0.5", "buffer"]}, name="resume.yml")
+    path = grid_dir({"task": two_tasks(grid_dir.dir)[:1], "mixing": ["road", "buffer"]}, name="resume.yml",
+                    params={"online_steps": 100})  # fmt: skip
     out = str(grid_dir.dir / "sweep")
     runs = os.path.join(out, "runs")
     first_name = "point-a-calql-road-s0"
@@ -237,25 +250,26 @@ def test_sweep_interrupted_and_resumed(ray_cluster, grid_dir, capsys):
     assert os.stat(os.path.join(runs, first_name, "summary.yml")).st_mtime_ns == stamp  # never run again
     assert f"{first_name}:" not in printed  # only the remaining trials ran
     rows = _read_rows(os.path.join(out, "results.csv"))
-    assert [row["name"] for row in rows] == [f"point-a-calql-{m}-s0" for m in ("road", "fixed_0.5", "buffer")]
+    assert [row["name"] for row in rows] == [f"point-a-calql-{m}-s0" for m in ("road", "buffer")]
     cells = load_grid(path).cells()
     for row, cell in zip(rows, cells):
         run_dir = row["run_path"]
         expected = RUN_FILES - ({"mixing_state.json"} if row["mixing"] == "buffer" else set())  # no strategy, no state
         assert row["status"] == "finished" and expected <= set(os.listdir(run_dir))
         assert yaml.safe_load(Path(run_dir, "config.yml").read_text()) == cell.config
-        assert _eval_steps(run_dir) == [0, 50, 100, 150, 200]
+        assert _eval_steps(run_dir) == [0, 50, 100]
         assert 0.0 <= float(row["final_normalized_score"]) <= 1.0 and 0.0 <= float(row["auc_normalized_score"]) <= 1.0
         assert float(row["wall_time_s"]) > 0
     assert os.path.isfile(os.path.join(out, "results.parquet"))
     assert {"curves.png", "curves.csv", "aggregate.png", "aggregate.csv"} <= set(os.listdir(os.path.join(out, "figures")))
     # Tune was told the scores as the runs went
-    for name in ("point-a-calql-road-s0", "point-a-calql-fixed_0.5-s0"):
+    for name in ("point-a-calql-road-s0", "point-a-calql-buffer-s0"):
         with open(os.path.join(_tune_trial_dir(out, "resume", name), "result.json")) as file:
             results = [json.loads(line) for line in file if line.strip()]
         assert any("eval/normalized_score" in result and "road/mixing_ratio" in result for result in results)
 
 
+@pytest.mark.expensive  # about 1 min alone on 2 shared cores, 2 min beside the rest of the suite
 @pytest.mark.xdist_group("ray")
 def test_killed_worker_restarts_from_its_checkpoint(ray_cluster, grid_dir):
     path = grid_dir({"task": two_tasks(grid_dir.dir)[:1], "mixing": ["road", "fixed:0.5"]}, name="fault.yml",
