@@ -3,6 +3,7 @@
 import csv
 import json
 import os
+import shutil
 import signal
 import threading
 import time
@@ -271,7 +272,8 @@ def test_sweep_interrupted_and_resumed(ray_cluster, grid_dir, capsys):
 
 @pytest.mark.expensive  # about 1 min alone on 2 shared cores, 2 min beside the rest of the suite
 @pytest.mark.xdist_group("ray")
-def test_killed_worker_restarts_from_its_checkpoint(ray_cluster, grid_dir):
+@pytest.mark.parametrize("lose_run_folder", [False, True])  # True: as on a node without the shared file system
+def test_killed_worker_restarts_from_its_checkpoint(ray_cluster, grid_dir, lose_run_folder):
     path = grid_dir({"task": two_tasks(grid_dir.dir)[:1], "mixing": ["road", "fixed:0.5"]}, name="fault.yml",
                     params={"online_steps": 600, "eval_every": 100})  # fmt: skip
     out = str(grid_dir.dir / "sweep")
@@ -284,12 +286,19 @@ def test_killed_worker_restarts_from_its_checkpoint(ray_cluster, grid_dir):
         end = time.time() + 300
         while time.time() < end and not killed:
             result_file = os.path.join(trial_dir, "result.json")
-            if os.path.isdir(checkpoints) and os.listdir(checkpoints) and os.path.isfile(result_file):
+            # Tune's copy of a checkpoint is there when the folder is lost, the run's own one otherwise
+            where = trial_dir if lose_run_folder else checkpoints
+            prefix = "checkpoint_" if lose_run_folder else "ckpt-"
+            saved = os.path.isdir(where) and any(name.startswith(prefix) for name in os.listdir(where))
+            if saved and os.path.isfile(result_file):
                 with open(result_file) as file:
                     results = [json.loads(line) for line in file if line.strip()]
                 steps = [result["step"] for result in results if "step" in result]
                 if steps and not results[-1].get("done") and steps[-1] <= 300:
                     os.kill(results[-1]["pid"], signal.SIGKILL)
+                    if lose_run_folder:
+                        time.sleep(0.5)  # the process is gone
+                        shutil.rmtree(os.path.join(out, "runs", victim))
                     killed.append(steps[-1])
                     return
             time.sleep(0.05)
