@@ -237,8 +237,6 @@ def load_grid(path: str | os.PathLike) -> Grid:
             grid.tasks = [_task_entry(path, value) for value in values]
         else:
             grid.axes[str(axis)] = values
-    if "task" not in axes:
-        grid.tasks = [{"env": None, "name": None}]
     _check_axes(grid)
     return grid
 
@@ -247,15 +245,12 @@ def _task_entry(path: str, value: Any) -> dict[str, Any]:
     entry = {"env": value} if isinstance(value, str) else value
     if not isinstance(entry, dict) or not entry.get("env"):
         raise ValueError(f"{path}: a task is an env id or a mapping with 'env' (and 'dataset'), not {value!r}.")
-    entry = dict(entry)
-    entry["name_given"] = bool(entry.get("name"))
-    entry["name"] = task_name(entry)
-    return entry
+    return dict(entry)
 
 
 def _check_axes(grid: Grid) -> None:
     """Unknown axes and keys fail here with the axis's name; the values fail in :meth:`Grid.cells`."""
-    if grid.tasks == [{"env": None, "name": None}]:
+    if not grid.tasks:  # no task axis
         try:
             env = resolve_config(grid.base, dict(grid.params)).get("env")
         except ValueError as error:
@@ -283,19 +278,20 @@ def _check_axes(grid: Grid) -> None:
             raise ValueError(f"{grid.path}: give {axis!r} inside the 'task' axis ({{env: ..., dataset: ...}}).")
     for task in grid.tasks:
         for key in task:
-            if key not in (*TASK_KEYS, "name_given") and key not in allowed:
+            if key not in TASK_KEYS and key not in allowed:
                 raise ValueError(
-                    f"{grid.path}: task {task['name']}: unknown key {key!r}{_suggest(key, [*TASK_KEYS, *allowed])}."
+                    f"{grid.path}: task {task.get('name') or task['env']}: unknown key {key!r}"
+                    f"{_suggest(key, [*TASK_KEYS, *allowed])}."
                 )
     for task in grid.tasks:
-        if "dataset" not in task and not task.get("name_given"):  # named after the dataset the base config gives it
+        if not task.get("name") and "dataset" not in task:  # named after the dataset the base config gives it
             try:
                 dataset = resolve_config(grid.base, dict(grid.params), task["env"]).get("dataset")
             except ValueError as error:
                 raise ValueError(f"{grid.path}: task {task['env']}: {error}") from error
-            if isinstance(dataset, str):
-                task["name"] = task_name({"env": task["env"], "dataset": dataset})
-        task.pop("name_given", None)
+            task["name"] = task_name({"env": task["env"], "dataset": dataset if isinstance(dataset, str) else None})
+        else:
+            task["name"] = task_name(task)
     names = [task["name"] for task in grid.tasks]
     duplicates = sorted({name for name in names if names.count(name) > 1})
     if duplicates:

@@ -245,9 +245,9 @@ def test_sweep_interrupted_and_resumed(ray_cluster, grid_dir, capsys):
     assert main(["sweep", path, "--out", out]) == 2  # a sweep is there: refused without --resume
     assert "continue it with --resume" in capsys.readouterr().err
 
-    second = run_sweep(path, out=out, resume=True, cpus_per_trial=2)
+    assert main(["sweep", path, "--out", out, "--resume", "--cpus-per-trial", "2"]) == 0
     printed = capsys.readouterr().out
-    assert not second.unfinished
+    assert "trials         2 of 2 finished" in printed and os.path.join(out, "results.csv") in printed
     assert os.stat(os.path.join(runs, first_name, "summary.yml")).st_mtime_ns == stamp  # never run again
     assert f"{first_name}:" not in printed  # only the remaining trials ran
     rows = _read_rows(os.path.join(out, "results.csv"))
