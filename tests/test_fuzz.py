@@ -5,12 +5,13 @@ are checked against their definition. The example counts add up to FUZZ_EXAMPLES
 docs/reliability.md); ``derandomize`` keeps every run of the suite on the same examples.
 """
 
+import inspect
 import math
 
 import numpy as np
 import pytest
 import yaml
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from tests.conftest import POINT_ENV_ID
 
@@ -64,17 +65,22 @@ CONFIG_KEYS = [
 def test_parse_value_never_crashes(text):
     try:
         parse_value(text)
+        event("accepted")
     except ValueError:
-        pass
+        event("refused")
 
 
 @fuzz("parse_overrides")
-@given(st.lists(st.text(max_size=20), max_size=4))
+@given(
+    st.lists(st.one_of(st.text(max_size=20), st.tuples(st.text(max_size=8), st.text(max_size=12)).map("=".join)), max_size=4)
+)
 def test_parse_overrides_never_crashes(items):
     try:
         overrides = parse_overrides(items)
     except ValueError:
+        event("refused")
         return
+    event("accepted")
     assert all(isinstance(key, str) for key in overrides)
 
 
@@ -86,17 +92,33 @@ def test_config_files_never_crash(tmp_path_factory, text):
     try:
         config = load_config_file(path, env_id=POINT_ENV_ID)
     except ValueError:
+        event("refused")
         return
+    event("accepted")
     assert isinstance(config, dict)
 
 
+# values of the right kind, mostly: the accepted configurations get their share of examples
+plausible_values = st.one_of(
+    st.integers(-2, 300),
+    st.floats(-0.5, 1.5),
+    st.sampled_from(["auto", "road", "fixed:0.3", "calql", "cql", "cpu"]),
+    st.booleans(),
+)
+
+
 @fuzz("resolve_config")
-@given(st.dictionaries(st.sampled_from(CONFIG_KEYS), yaml_values, max_size=6), st.booleans())
+@given(
+    st.dictionaries(st.sampled_from(CONFIG_KEYS), st.one_of(plausible_values, plausible_values, yaml_values), max_size=3),
+    st.booleans(),
+)
 def test_resolve_config_never_crashes(config, with_env):
     try:
         resolved = resolve_config(config, env_id=POINT_ENV_ID if with_env else None)
     except ValueError:
+        event("refused")
         return
+    event("accepted")
     # what passes is a complete, typed run configuration
     for key in ("offline_steps", "online_steps", "eval_every", "eval_episodes", "checkpoint_every", "seed"):
         assert isinstance(resolved[key], int) and not isinstance(resolved[key], bool) and resolved[key] >= 0
@@ -114,32 +136,49 @@ def test_mixing_spec_text_never_crashes(spec):
     for parse in (parse_mixing_spec, mixing_from_spec):
         try:
             parse(spec)
+            event(f"{parse.__name__} accepted")
         except ValueError:
-            pass
+            event(f"{parse.__name__} refused")
+
+
+def strategy_parameters(name):
+    cls = STRATEGIES.get(name.lower())
+    if cls is None:
+        return ["c", "x"]
+    return [p for p in inspect.signature(cls.__init__).parameters if p != "self"] + ["x"]
+
+
+good_fraction = st.floats(0.0, 1.0).map(lambda v: f"{v:.2f}")
+spec_values = st.one_of(
+    good_fraction,
+    good_fraction,
+    st.integers(1, 50).map(str),
+    st.lists(good_fraction, min_size=1, max_size=4).map(",".join),
+    st.floats(-0.5, 1.5).map(lambda v: f"{v:.2f}"),
+    st.sampled_from(["nan", "inf", "-1", "paper", "ucb1", "", "abc"]),
+)
+
+
+@st.composite
+def mixing_specs(draw):
+    name = draw(st.sampled_from([*STRATEGIES, "buffer", "Road", "ucb"]))
+    fields = []
+    if draw(st.booleans()):
+        fields.append(draw(spec_values))  # the positional main argument
+    for _ in range(draw(st.integers(0, 2))):
+        fields.append(f"{draw(st.sampled_from(strategy_parameters(name)))}={draw(spec_values)}")
+    return ":".join([name, *fields])
 
 
 @fuzz("mixing_spec_fields")
-@given(
-    st.sampled_from([*STRATEGIES, "buffer", "Road", "ucb"]),
-    st.lists(
-        st.one_of(
-            st.tuples(
-                st.sampled_from(
-                    ["c", "arms", "m", "start", "end", "floor", "window", "gamma", "mean_delay", "seed", "bonus", "x"]
-                ),
-                st.one_of(st.floats(allow_nan=True).map(str), st.integers(-5, 50).map(str), st.text(max_size=6)),
-            ).map("=".join),
-            st.lists(st.floats(-0.5, 1.5).map(lambda v: f"{v:.2f}"), max_size=4).map(",".join),
-        ),
-        max_size=3,
-    ),
-)
-def test_mixing_specs_with_parameters_never_crash(name, fields):
-    spec = ":".join([name, *fields])
+@given(mixing_specs())
+def test_mixing_specs_with_parameters_never_crash(spec):
     try:
         strategy, mode = parse_mixing_spec(spec, seed=0)
     except ValueError:
+        event("refused")
         return
+    event("accepted")
     assert mode in ("mixed", "buffer")
     if strategy is not None:
         m = strategy.choose(0.5)
@@ -182,7 +221,9 @@ def test_from_arrays_accepts_or_refuses_clearly(arrays):
     try:
         dataset = OfflineDataset.from_arrays(**arrays)
     except ValueError:
+        event("refused")
         return
+    event("accepted")
     n = len(dataset)
     assert n > 0 and dataset.observations.dtype == np.float32
     for name in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts"):
