@@ -639,8 +639,8 @@ def _dict_keys_mismatch(dataset_space: Any, env: Any) -> str | None:
     extra = [key for key in dataset_keys if key not in env_keys]
     if not missing and not extra:
         return None
-    parts = [f"lacks the key{'s' if len(missing) > 1 else ''} {', '.join(map(repr, missing))}"] if missing else []
-    parts += [f"has the extra key{'s' if len(extra) > 1 else ''} {', '.join(map(repr, extra))}"] if extra else []
+    parts = [f"lack the key{'s' if len(missing) > 1 else ''} {', '.join(map(repr, missing))}"] if missing else []
+    parts += [f"have the extra key{'s' if len(extra) > 1 else ''} {', '.join(map(repr, extra))}"] if extra else []
     return (
         f"the dataset's Dict observations {' and '.join(parts)} (the environment's keys: {', '.join(env_keys)}); "
         "use a dataset recorded with this environment's observations."

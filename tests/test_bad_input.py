@@ -178,7 +178,7 @@ CASES = [
     ("corrupt Minari metadata", case_corrupt_metadata, "metadata.json is corrupt"),
     ("NaN rewards", case_nan_rewards, "rewards"),
     ("actions out of bounds", case_actions_out_of_bounds, "outside the action bounds"),
-    ("Dict observations with a missing key", case_dict_missing_key, "lacks the key 'desired_goal'"),
+    ("Dict observations with a missing key", case_dict_missing_key, "lack the key 'desired_goal'"),
     ("unknown YAML key", case_unknown_yaml_key, "did you mean 'cql_min_q_weight'"),
     ("negative step count", case_negative_steps, "'online_steps' must be a non-negative integer"),
     ("arm outside [0, 1]", case_arm_outside, "must be in [0, 1]"),
