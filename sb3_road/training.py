@@ -35,6 +35,7 @@ import numpy as np
 import torch as th
 import yaml
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.logger import CSVOutputFormat
 
 from sb3_road.common.checkpoints import (
     CheckpointError,
@@ -364,7 +365,7 @@ def _make_out_dir(out: str, model: Any, checkpoint_every: int, online_steps: int
     return made
 
 
-class AppendingCSVOutputFormat:
+class AppendingCSVOutputFormat(CSVOutputFormat):
     """
     SB3's CSV output, continuing an existing ``progress.csv`` (a resumed run) instead of truncating it. It keeps
     SB3's behaviour of rewriting the header when new keys appear.
@@ -372,19 +373,15 @@ class AppendingCSVOutputFormat:
     :param filename: the CSV file
     """
 
-    def __new__(cls, filename: str):
-        from stable_baselines3.common.logger import CSVOutputFormat
-
-        output = CSVOutputFormat.__new__(CSVOutputFormat)
-        output.separator, output.quotechar = ",", '"'
+    def __init__(self, filename: str) -> None:  # not CSVOutputFormat.__init__, which truncates the file
+        self.separator, self.quotechar = ",", '"'
         if os.path.isfile(filename) and os.path.getsize(filename) > 0:
-            output.file = open(filename, "r+")
-            output.keys = next(csv.reader([output.file.readline()]))
-            output.file.seek(0, os.SEEK_END)
+            self.file = open(filename, "r+")  # closed by Logger.close()
+            self.keys = next(csv.reader([self.file.readline()]))
+            self.file.seek(0, os.SEEK_END)
         else:
-            output.file = open(filename, "w+")
-            output.keys = []
-        return output
+            self.file = open(filename, "w+")
+            self.keys = []
 
 
 def _make_logger(out: str, max_q: float | None) -> Any:
@@ -562,6 +559,7 @@ def _run(
 
     result = RunResult(out=os.path.abspath(out), config=resolved, dataset_size=len(info.dataset))
     evaluator = Evaluator(info, resolved["eval_episodes"], resolved["seed"])
+    # wall_time: seconds of the earlier processes of this run, up to their last checkpoint
     run_state: dict[str, Any] = {"start_evaluated": False, "last_eval_step": -1, "last_checkpoint_step": 0, "wall_time": 0.0}
     if checkpoint is not None:
         try:
@@ -572,13 +570,15 @@ def _run(
             ) from error
         run_state.update(restored["run_state"])
         result.evaluations = list(run_state["evaluations"])
+    earlier_wall_time = float(run_state["wall_time"])
     monitor = EvalAndProgressCallback(evaluator, resolved["eval_every"], 0, result, progress_bar)
     monitor.init_callback(model)
     monitor._last_eval_step = run_state["last_eval_step"]
 
     def save() -> str:
+        run_state["wall_time"] = earlier_wall_time + time.time() - start_time
         return _save_run_checkpoint(
-            out, model, mixing_callback, evaluator, result, run_state, monitor, dataset_hash, start_time, on_checkpoint
+            out, model, mixing_callback, evaluator, result, run_state, monitor, dataset_hash, on_checkpoint
         )
 
     try:
@@ -620,7 +620,7 @@ def _run(
         mixing_callback.save_mixing_state(os.path.join(out, "mixing_state.json"))
     save()  # the final state, so that --resume can extend the run with its replay buffer
     model.logger.close()
-    result.wall_time = run_state["wall_time"]
+    result.wall_time = earlier_wall_time + time.time() - start_time
     _write_yaml(
         os.path.join(out, "summary.yml"),
         {
@@ -672,7 +672,6 @@ def _save_run_checkpoint(
     run_state: dict[str, Any],
     monitor: "EvalAndProgressCallback",
     dataset_hash: str | None,
-    start_time: float,
     on_checkpoint: "Callable[[str, RunResult], None] | None",
 ) -> str:
     folder = os.path.join(out, CHECKPOINTS)
@@ -688,20 +687,17 @@ def _save_run_checkpoint(
         )
     history = list(mixing_callback.history) if mixing_callback is not None else []
     _write_history(os.path.join(out, "mixing_history.csv"), history)
-    now = time.time()
     run_state.update(
         evaluations=list(result.evaluations),
         last_eval_step=int(monitor._last_eval_step),
         last_checkpoint_step=int(model.num_timesteps),
-        wall_time=run_state["wall_time"] + now - run_state.get("_segment_start", start_time),
-        _segment_start=now,
     )
     save_checkpoint(
         path,
         model,
         mixing_callback,
         eval_envs=[evaluator.env],
-        run_state={key: value for key, value in run_state.items() if key != "_segment_start"},
+        run_state=run_state,
         files={name: os.path.join(out, name) for name in ("progress.csv", "mixing_history.csv")},
         dataset_hash=dataset_hash,
     )
