@@ -7,9 +7,10 @@ The ``sb3-road`` command line: a thin dispatcher, one ``_add_<cmd>_parser`` and 
 - ``sb3-road demo``: Cal-QL with ROAD and with Fixed-0.5 on a small local PointMaze dataset, side by side;
 - ``sb3-road collect``: make a dataset (:mod:`sb3_road.datasets.cli`).
 
-Bad input (an unknown environment, algorithm, mixing spec or key, a config that does not parse, a dataset that
-does not fit the environment, ``--resume`` of a folder that is not a run) exits with code 2 and a one-line
-message; ``--debug`` shows the traceback instead.
+Bad input (an unknown environment, algorithm, mixing spec or key, a value of the wrong type or range, a config
+that does not parse, a dataset that does not fit the environment, ``--resume`` of a folder that is not a run)
+exits with code 2 and a one-line message; ``--debug`` shows the traceback instead. A run stopped by a guard
+(NaN/inf, ``--max-q``, a failing environment, a full disk) exits with code 3 and keeps its last checkpoint.
 """
 
 import argparse
@@ -134,6 +135,8 @@ def _run_train(args: argparse.Namespace) -> int:
             raise BadInput("--resume reads the run's own config.yml: give no CONFIG.yml and no --env.")
         result = train_run(overrides=overrides, resume=args.resume, force=args.force, progress_bar=not args.no_progress)
     else:
+        if args.force:
+            raise BadInput("--force only goes with --resume DIR (to resume with a changed configuration).")
         if args.config is None and args.env is None:
             raise BadInput("Give a CONFIG.yml or --env ID (and --dataset ID|PATH); see `sb3-road train --help`.")
         resolved = resolve_config(args.config, overrides, args.env)  # fails early, before any folder is made

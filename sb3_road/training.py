@@ -692,6 +692,28 @@ def _save_run_checkpoint(
         last_eval_step=int(monitor._last_eval_step),
         last_checkpoint_step=int(model.num_timesteps),
     )
+    try:
+        _write_checkpoint(path, model, mixing_callback, evaluator, run_state, out, dataset_hash)
+    except OSError as error:  # the disk filled up after all, or the folder went away: the older checkpoint stays
+        last = latest_checkpoint(folder)
+        raise TrainingStopped(
+            f"Could not write the checkpoint {path} ({error.strerror or error}); the last complete checkpoint is {last}"
+        ) from error
+    prune_checkpoints(folder, keep=1)
+    if on_checkpoint is not None:
+        on_checkpoint(path, result)
+    return path
+
+
+def _write_checkpoint(
+    path: str,
+    model: Any,
+    mixing_callback: Any,
+    evaluator: "Evaluator",
+    run_state: dict[str, Any],
+    out: str,
+    dataset_hash: str | None,
+) -> None:
     save_checkpoint(
         path,
         model,
@@ -701,10 +723,6 @@ def _save_run_checkpoint(
         files={name: os.path.join(out, name) for name in ("progress.csv", "mixing_history.csv")},
         dataset_hash=dataset_hash,
     )
-    prune_checkpoints(folder, keep=1)
-    if on_checkpoint is not None:
-        on_checkpoint(path, result)
-    return path
 
 
 def _first_line(error: BaseException) -> str:

@@ -126,3 +126,27 @@ def test_disk_full_and_unwritable_out_fail_at_start(tmp_path, npz_dataset, capsy
     (tmp_path / "file.txt").write_text("x")
     code, err = run(capsys, train(npz_dataset, tmp_path / "file.txt" / "run"))
     assert code == 2 and "cannot be written" in err, err
+
+
+def test_a_checkpoint_that_cannot_be_written_stops_the_run(tmp_path, npz_dataset):
+    import shutil
+
+    from sb3_road.common.checkpoints import checkpoint_name
+    from sb3_road.common.guards import TrainingStopped
+    from sb3_road.training import train_run
+
+    out = tmp_path / "run"
+
+    def break_the_folder(path, result):
+        if os.path.basename(path) == checkpoint_name(10, 20):  # the checkpoints folder becomes a file
+            shutil.rmtree(out / "checkpoints")
+            (out / "checkpoints").write_text("not a folder")
+
+    config = dict(
+        env=FAULTY_ID, dataset=npz_dataset, offline_steps=10, online_steps=60, eval_every=0, eval_episodes=1,
+        checkpoint_every=20, batch_size=16, cql_n_actions=2, policy_kwargs={"net_arch": [16, 16]},
+        mixing_kwargs={"update_every_steps": 20, "reward": "return"},
+    )  # fmt: skip
+    with pytest.raises(TrainingStopped, match=r"Could not write the checkpoint .*ckpt-0000000010-000000000040"):
+        train_run(config, out=str(out), progress_bar=False, on_checkpoint=break_the_folder)
+    assert (out / "RUNNING").exists()
