@@ -48,31 +48,49 @@ def start(args):
     )
 
 
-def kill_and_resume(args, out, kills, rng, max_delay):
-    """Start the run, SIGKILL it ``kills`` times at random moments after it began, then let it finish."""
-    delays, phases, done = [], [], 0
+def progress(out):
+    """Offline gradient steps plus online env steps of the run's last complete checkpoint (0 without one)."""
+    last = latest_checkpoint(os.path.join(out, "checkpoints"))
+    if last is None:
+        return 0
+    manifest = read_manifest(last)
+    return manifest["offline_gradient_steps"] + manifest["num_timesteps"]
+
+
+def running_pid(out):
+    try:
+        with open(os.path.join(out, "RUNNING")) as file:
+            return int(file.readline().split()[1])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def kill_and_resume(args, out, targets, rng, jitter):
+    """
+    Start the run; for each target (offline + online steps), wait until the process has begun its run and the run's
+    checkpoints reach the target, wait a random 0 to ``jitter`` seconds more (the kill lands anywhere between two
+    checkpoints, or while one is written), SIGKILL it and resume; then let the last process finish.
+
+    :return: the progress (in steps) at each kill and the phase of the last checkpoint before it
+    """
+    kills = []
     proc = start(args)
-    while True:
-        if done < kills:
-            deadline = time.time() + 120
-            while proc.poll() is None and not os.path.isfile(os.path.join(out, "RUNNING")) and time.time() < deadline:
-                time.sleep(0.05)
-            delay = rng.uniform(0.0, max_delay)
-            time.sleep(delay)
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGKILL)
-                proc.wait()
-                delays.append(round(delay, 2))
-                last = latest_checkpoint(os.path.join(out, "checkpoints"))
-                phases.append("none" if last is None else "online" if read_manifest(last)["num_timesteps"] else "offline")
-                done += 1
-                proc = start(["train", "--resume", str(out), "--no-progress"])
-                continue
-        _, err = proc.communicate(timeout=600)
-        assert proc.returncode == 0, err.decode()[-2000:]
-        counts = {phase: phases.count(phase) for phase in ("none", "offline", "online")}
-        print(f"\nthe last checkpoint before each kill: {counts} (none: killed before the first checkpoint)")
-        return delays
+    for target in targets:
+        deadline = time.time() + 300
+        while proc.poll() is None and time.time() < deadline and (running_pid(out) != proc.pid or progress(out) < target):
+            time.sleep(0.02)
+        time.sleep(rng.uniform(0.0, jitter))
+        if proc.poll() is not None:
+            break  # finished before this kill point
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        last = latest_checkpoint(os.path.join(out, "checkpoints"))
+        phase = "none" if last is None else "online" if read_manifest(last)["num_timesteps"] else "offline"
+        kills.append((progress(out), phase))
+        proc = start(["train", "--resume", str(out), "--no-progress"])
+    _, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err.decode()[-2000:]
+    return kills
 
 
 def progress_rows(run):
@@ -124,27 +142,36 @@ def compare_runs(reference, resumed, online_steps):
     return lost
 
 
-def kill_resume_cycles(tmp_path, kills, offline_steps, online_steps, max_delay, seed):
+def kill_resume_cycles(tmp_path, targets, offline_steps, online_steps, jitter, seed):
     dataset = str(tmp_path / "point.npz")
     make_point_dataset(n_episodes=10).to_npz(dataset)
     reference, resumed = tmp_path / "reference", tmp_path / "resumed"
     assert main(run_args(dataset, reference, offline_steps, online_steps)) == 0  # uninterrupted, in this process
-    delays = kill_and_resume(
-        run_args(dataset, resumed, offline_steps, online_steps), resumed, kills, random.Random(seed), max_delay
-    )
+    args = run_args(dataset, resumed, offline_steps, online_steps)
+    kills = kill_and_resume(args, str(resumed), targets, random.Random(seed), jitter)
     lost = compare_runs(str(reference), str(resumed), online_steps)
-    print(f"\nkill-and-resume: {len(delays)} kills at {delays} s after the run began; transitions lost: {lost}")
-    return delays, lost
+    phases = {phase: sum(p == phase for _, p in kills) for phase in ("none", "offline", "online")}
+    print(
+        f"\nkill-and-resume: {len(kills)} kills, at steps {[s for s, _ in kills]} (offline + online) of the last checkpoint;"
+    )
+    print(f"the phase of the last checkpoint before each kill: {phases}; transitions lost: {lost}")
+    return kills, lost
 
 
 def test_kill_and_resume_small(tmp_path):
-    # one kill early (often in pre-training), one later (often online)
-    delays, lost = kill_resume_cycles(tmp_path, kills=2, offline_steps=60, online_steps=150, max_delay=2.5, seed=0)
-    assert len(delays) == 2 and lost == 0
+    # one kill point in pre-training, one in the online phase
+    rng = random.Random(0)
+    targets = [rng.uniform(0, 100), 300 + rng.uniform(0, 100)]
+    kills, lost = kill_resume_cycles(tmp_path, targets, offline_steps=300, online_steps=150, jitter=0.2, seed=0)
+    assert [phase for _, phase in kills] == ["offline", "online"] and lost == 0
 
 
 @pytest.mark.expensive
 def test_kill_and_resume_20_cycles(tmp_path):
     seed = int(os.environ.get("SB3_ROAD_KILL_SEED", "12"))
-    delays, lost = kill_resume_cycles(tmp_path, kills=20, offline_steps=300, online_steps=1500, max_delay=3.0, seed=seed)
-    assert len(delays) == 20 and lost == 0
+    rng = random.Random(seed)
+    offline_steps, online_steps = 400, 1600
+    targets = sorted(rng.uniform(0, offline_steps + online_steps - 50) for _ in range(20))
+    kills, lost = kill_resume_cycles(tmp_path, targets, offline_steps, online_steps, jitter=1.0, seed=seed)
+    assert len(kills) == 20 and lost == 0
+    assert {phase for _, phase in kills} >= {"offline", "online"}
