@@ -5,6 +5,7 @@ import json
 import os
 import shutil
 import signal
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -320,3 +321,42 @@ def test_killed_worker_restarts_from_its_checkpoint(ray_cluster, grid_dir, lose_
         reported = [json.loads(line) for line in file if line.strip()]
     after = [result["step"] for result in reported if result.get("trial_starts") == 2 and "step" in result]
     assert after and min(after) > 0 and after[-1] == 600  # the restart went on from a checkpoint, not from step 0
+
+
+@pytest.mark.expensive  # starts a second Ray (a head node), about 40 s
+def test_the_same_grid_runs_on_an_existing_cluster(grid_dir, tmp_path):
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    env = {**os.environ, "PYTHONPATH": REPO, "OMP_NUM_THREADS": "1"}
+    ray_dir = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # short: Ray's socket paths must fit in 107 bytes
+    head = subprocess.Popen(
+        ["ray", "start", "--head", "--port", str(port), "--num-cpus", "2", "--include-dashboard=false", "--block",
+         "--temp-dir", ray_dir],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        path = grid_dir({"mixing": ["road", "buffer"]})
+        out = str(tmp_path / "sweep")
+        command = [sys.executable, "-m", "sb3_road.cli", "sweep", path, "--out", out, "--no-figures"]
+        end = time.time() + 60
+        while True:  # the head takes a few seconds to listen
+            done = subprocess.run([*command, "--address", f"127.0.0.1:{port}"], env=env, capture_output=True, text=True)
+            if done.returncode != 2 or "Cannot reach" not in done.stderr or time.time() > end or head.poll() is not None:
+                break
+            time.sleep(2)
+        assert done.returncode == 0, done.stderr[-2000:]
+        rows = _read_rows(os.path.join(out, "results.csv"))
+        assert [row["status"] for row in rows] == ["finished", "finished"]
+        # RAY_ADDRESS is what `--address auto` finds on a node of the cluster
+        auto_command = [*command[:5], "--out", out + "-auto", "--no-figures", "--address", "auto"]
+        auto = subprocess.run(auto_command, env={**env, "RAY_ADDRESS": f"127.0.0.1:{port}"}, capture_output=True, text=True)
+        assert auto.returncode == 0, auto.stderr[-2000:]
+    finally:
+        head.terminate()  # `ray start --block` stops the head's processes when it is terminated
+        head.wait(timeout=60)
+        shutil.rmtree(ray_dir, ignore_errors=True)
