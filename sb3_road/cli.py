@@ -5,11 +5,13 @@ The ``sb3-road`` command line: a thin dispatcher, one ``_add_<cmd>_parser`` and 
   :func:`sb3_road.config.build_model`;
 - ``sb3-road plot``: the paper's figures from run folders (:mod:`sb3_road.plots`);
 - ``sb3-road demo``: Cal-QL with ROAD and with Fixed-0.5 on a small local PointMaze dataset, side by side;
-- ``sb3-road collect``: make a dataset (:mod:`sb3_road.datasets.cli`).
+- ``sb3-road collect``: make a dataset (:mod:`sb3_road.datasets.cli`);
+- ``sb3-road sweep``: a grid of runs as Ray Tune trials (:mod:`sb3_road.sweep`).
 
-Bad input (an unknown environment, algorithm, mixing spec or key, a config that does not parse, a dataset that
-does not fit the environment, ``--resume`` of a folder that is not a run) exits with code 2 and a one-line
-message; ``--debug`` shows the traceback instead.
+Bad input (an unknown environment, algorithm, mixing spec or key, a value of the wrong type or range, a config
+that does not parse, a dataset that does not fit the environment, ``--resume`` of a folder that is not a run)
+exits with code 2 and a one-line message; ``--debug`` shows the traceback instead. A run stopped by a guard
+(NaN/inf, ``--max-q``, a failing environment, a full disk) exits with code 3 and keeps its last checkpoint.
 """
 
 import argparse
@@ -20,6 +22,8 @@ from collections.abc import Sequence
 from typing import Any
 
 EXIT_BAD_INPUT = 2
+#: a guard stopped the run (divergence, a failing environment, a full disk); its last checkpoint is kept
+EXIT_STOPPED = 3
 
 
 class BadInput(ValueError):
@@ -76,7 +80,21 @@ def _add_train_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--eval-every", type=int, default=None, metavar="N", help="environment steps between evaluations")
     parser.add_argument("--eval-episodes", type=int, default=None, metavar="N", help="episodes per evaluation")
     parser.add_argument("--out", default=None, metavar="DIR", help="run folder (default runs/<env>-<algo>-<mixing>-s<seed>)")
-    parser.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR")
+    parser.add_argument(
+        "--resume", default=None, metavar="DIR", help="continue the run in DIR (after a kill: from its last checkpoint)"
+    )
+    parser.add_argument("--force", action="store_true", help="with --resume: accept a changed configuration")
+    parser.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=None,
+        metavar="N",
+        help="checkpoint every N steps (default auto: 20000 for runs of 100000 steps or more, else 0 = only at the end)",
+    )
+    parser.add_argument(
+        "--deterministic", action="store_true", default=None, help="deterministic torch algorithms and one thread"
+    )
+    parser.add_argument("--max-q", type=float, default=None, metavar="Q", help="stop when a logged Q-value exceeds Q")
     parser.add_argument(
         "--pretrained",
         default=None,
@@ -95,7 +113,7 @@ def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
 
     overrides = parse_overrides(args.param)
     keys = ("algo", "dataset", "mixing", "offline_steps", "online_steps", "seed", "eval_every", "eval_episodes", "device")
-    for key in (*keys, "pretrained"):
+    for key in (*keys, "checkpoint_every", "deterministic", "max_q", "pretrained"):
         value = getattr(args, key)
         if value is not None:
             overrides[key] = value
@@ -127,8 +145,10 @@ def _run_train(args: argparse.Namespace) -> int:
     if args.resume is not None:
         if args.config is not None or args.env is not None:
             raise BadInput("--resume reads the run's own config.yml: give no CONFIG.yml and no --env.")
-        result = train_run(overrides=overrides, resume=args.resume, progress_bar=not args.no_progress)
+        result = train_run(overrides=overrides, resume=args.resume, force=args.force, progress_bar=not args.no_progress)
     else:
+        if args.force:
+            raise BadInput("--force only goes with --resume DIR (to resume with a changed configuration).")
         if args.config is None and args.env is None:
             raise BadInput("Give a CONFIG.yml or --env ID (and --dataset ID|PATH); see `sb3-road train --help`.")
         # fails early, before any folder is made
@@ -201,6 +221,55 @@ def _run_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------------------------- sweep
+def _add_sweep_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "sweep",
+        help="run a grid of tasks x methods x algorithms x seeds on Ray Tune",
+        description="Run every cell of GRID.yml (a base config and its axes) as a Ray Tune trial that writes the run "
+        "folder `sb3-road train` writes, under OUT/runs/; then write OUT/results.csv and OUT/figures/. Without "
+        "--address Ray runs in this process on this machine's cores; --address auto (or ray://HOST:PORT) runs the "
+        "same grid on an existing Ray cluster. Needs the sweep extra: pip install 'sb3_road[sweep]'.",
+    )
+    parser.add_argument("grid", metavar="GRID.yml", help="grid file (see docs/cli.md)")
+    parser.add_argument("--address", default=None, metavar="ADDR", help="Ray cluster: auto, HOST:PORT or ray://HOST:PORT")
+    parser.add_argument("--num-cpus", type=int, default=None, metavar="N", help="CPUs of the embedded Ray (default: all)")
+    parser.add_argument("--cpus-per-trial", type=float, default=1.0, metavar="C", help="CPUs per trial (default 1)")
+    parser.add_argument("--gpus-per-trial", type=float, default=0.0, metavar="G", help="GPUs per trial (default 0)")
+    parser.add_argument("--out", default=None, metavar="DIR", help="the sweep's folder (default runs/sweeps/<grid name>)")
+    parser.add_argument("--resume", action="store_true", help="continue the sweep in --out: run only unfinished trials")
+    parser.add_argument("--max-failures", type=int, default=3, metavar="N", help="restarts of a failed trial (default 3)")
+    parser.add_argument("--no-figures", action="store_true", help="do not draw figures/curves.png and aggregate.png")
+    parser.add_argument(
+        "--num-threads", type=int, default=1, help="PyTorch CPU threads of each trial (default 1, the fastest on shared cores)"
+    )
+    parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
+    parser.set_defaults(handler=_run_sweep)
+
+
+def _run_sweep(args: argparse.Namespace) -> int:
+    try:
+        import ray  # noqa: F401
+    except ImportError as error:
+        raise BadInput(f"sb3-road sweep needs Ray Tune: pip install 'sb3_road[sweep]' ({error}).") from error
+    from sb3_road.sweep import format_summary, run_sweep
+
+    result = run_sweep(
+        args.grid,
+        out=args.out,
+        address=args.address,
+        num_cpus=args.num_cpus,
+        cpus_per_trial=args.cpus_per_trial,
+        gpus_per_trial=args.gpus_per_trial,
+        resume=args.resume,
+        num_threads=args.num_threads,
+        max_failures=args.max_failures,
+        figures=not args.no_figures,
+    )
+    print(format_summary(result))
+    return 0 if not result.unfinished else 1
+
+
 # ---------------------------------------------------------------------------------------------- dispatch
 def build_parser() -> argparse.ArgumentParser:
     """
@@ -212,7 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_plot_parser(subparsers)
     _add_demo_parser(subparsers)
     _add_collect_parser(subparsers)
-    # `sweep` (a later issue) adds itself here with the same pattern
+    _add_sweep_parser(subparsers)
     return parser
 
 
@@ -228,6 +297,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     :param argv: arguments (None: ``sys.argv[1:]``)
     :return: exit code (2 for bad input)
     """
+    from sb3_road.common.guards import TrainingStopped
+
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "handler", None) is None:
@@ -240,8 +311,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             traceback.print_exc()
         print(f"sb3-road {args.command}: error: {_one_line(error)}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except TrainingStopped as error:
+        if getattr(args, "debug", False):
+            traceback.print_exc()
+        print(f"sb3-road {args.command}: stopped: {_one_line(error)}", file=sys.stderr)
+        return EXIT_STOPPED
     except KeyboardInterrupt:
-        print(f"sb3-road {args.command}: interrupted; nothing was written to the output folder.", file=sys.stderr)
+        hint = "; continue the run with `sb3-road train --resume DIR`" if args.command == "train" else ""
+        print(f"sb3-road {args.command}: interrupted{hint}.", file=sys.stderr)
         return 130
 
 
