@@ -158,7 +158,6 @@ def _run_train(args: argparse.Namespace) -> int:
                 f"No CONFIG.yml: using the settings of {resolved['defaults_from']} for {resolved['env']} "
                 f"({resolved['offline_steps']} offline steps, {resolved['online_steps']} online steps; options and "
                 "-p key=value replace them).",
-                file=sys.stderr,
             )
         out = args.out or default_out(resolved)
         result = train_run(resolved, out=out, progress_bar=not args.no_progress)

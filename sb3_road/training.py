@@ -251,8 +251,28 @@ class EvalAndProgressCallback(BaseCallback):
                 self._update_postfix()
         if self.eval_every > 0 and step % self.eval_every == 0 and step != self._last_eval_step:
             self.evaluate()
-        # with train_freq=(1, "episode") SB3 would finish the episode past the budget: stop at it exactly
-        return step - self._start < self.total
+        if step - self._start >= self.total and self._collects_whole_episodes():
+            # SB3 would run on to the end of the episode, past the run's budget: stop at it exactly
+            self._store_last_transition()
+            return False
+        return True
+
+    def _collects_whole_episodes(self) -> bool:
+        train_freq = getattr(self.model, "train_freq", None)
+        return getattr(getattr(train_freq, "unit", None), "value", None) == "episode"
+
+    def _store_last_transition(self) -> None:
+        """
+        Keep the transition of this step, which SB3 stores only after the callbacks have returned: stopping here
+        would otherwise lose it (the online buffer would hold one transition fewer than the steps taken).
+        """
+        model, local = self.model, self.locals
+        if "buffer_actions" not in local:  # not called from SB3's collect_rollouts
+            return
+        model._update_info_buffer(local["infos"], local["dones"])
+        model._store_transition(
+            model.replay_buffer, local["buffer_actions"], local["new_obs"], local["rewards"], local["dones"], local["infos"]
+        )
 
     def _on_training_end(self) -> None:
         if self._last_eval_step != int(self.model.num_timesteps):

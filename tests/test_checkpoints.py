@@ -33,6 +33,8 @@ def make_model(dataset_path, seed=3):
         batch_size=16,
         cql_n_actions=2,
         learning_starts=50,  # steps 37 to 50 act with the action space's own random generator
+        train_freq=1,  # counts in steps: learn(37) stops mid-episode (the default loop collects whole episodes)
+        gradient_steps=1,
         cql_lagrange=True,  # a Lagrange multiplier and its optimizer to restore
         policy_kwargs=dict(net_arch=[16, 16]),
         seed=seed,

@@ -105,7 +105,8 @@ def test_cli_says_which_defaults_it_used(tmp_path, capsys, monkeypatch):
     # the message comes before anything is built: a missing dataset still fails after it, with exit code 2
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "empty-store"))
     code = main(["train", "--env", "sb3_road/door-binary-v0", "--out", str(tmp_path / "run"), "--no-progress"])
-    err = capsys.readouterr().err
-    assert "using the settings of zoo_configs/calql.yml for sb3_road/door-binary-v0 (20000 offline steps" in err
+    captured = capsys.readouterr()
+    err = captured.err
+    assert "using the settings of zoo_configs/calql.yml for sb3_road/door-binary-v0 (20000 offline steps" in captured.out
     assert code == 2 and "sb3_road/door-cloned-v0" in err
     assert not [name for name in os.listdir(tmp_path) if name.startswith(".") or name == "run"]
