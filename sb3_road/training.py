@@ -441,6 +441,34 @@ class _RolloutStartGuard(BaseCallback):
         return True
 
 
+def restore_run_folder(checkpoint: str, out: str) -> str:
+    """
+    Make a run folder from a checkpoint folder alone (for instance the copy that Ray Tune hands a restarted trial),
+    so that ``train_run(resume=out)`` goes on from that checkpoint. A checkpoint holds the run's ``config.yml``,
+    ``progress.csv`` and ``mixing_history.csv`` as they stood.
+
+    :param checkpoint: a complete checkpoint folder, under any name
+    :param out: the run folder to make (must not exist, or be empty)
+    :return: ``out``
+    :raises CheckpointError: when ``checkpoint`` is not a complete checkpoint of a run
+    """
+    manifest = read_manifest(checkpoint)
+    if not os.path.isfile(os.path.join(checkpoint, "config.yml")):
+        raise CheckpointError(f"The checkpoint {checkpoint} holds no config.yml: it was not written by a run (train_run).")
+    check_out_dir(out)
+    folder = os.path.join(out, CHECKPOINTS)
+    os.makedirs(folder, exist_ok=True)
+    shutil.copytree(
+        checkpoint, os.path.join(folder, checkpoint_name(manifest["offline_gradient_steps"], manifest["num_timesteps"]))
+    )
+    for name in ("config.yml", "progress.csv", "mixing_history.csv"):
+        if os.path.isfile(os.path.join(checkpoint, name)):
+            shutil.copyfile(os.path.join(checkpoint, name), os.path.join(out, name))
+    with open(os.path.join(out, RUNNING), "w") as file:
+        file.write(f"restored from {os.path.abspath(checkpoint)}\n")
+    return out
+
+
 # ---------------------------------------------------------------------------------------------- the run
 def train_run(
     config: "dict[str, Any] | str | None" = None,
@@ -720,7 +748,7 @@ def _write_checkpoint(
         mixing_callback,
         eval_envs=[evaluator.env],
         run_state=run_state,
-        files={name: os.path.join(out, name) for name in ("progress.csv", "mixing_history.csv")},
+        files={name: os.path.join(out, name) for name in ("config.yml", "progress.csv", "mixing_history.csv")},
         dataset_hash=dataset_hash,
     )
 

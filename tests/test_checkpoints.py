@@ -189,3 +189,35 @@ def test_resume_refuses_a_run_that_is_still_running(tmp_path, dataset_path):
         sleeper.wait()
     result = train_run(resume=str(out), overrides={"online_steps": 40}, progress_bar=False)  # its process is gone
     assert not (out / RUNNING).exists() and result.evaluations[-1][0] == 40
+
+
+def test_a_run_goes_on_from_a_copied_checkpoint_alone(tmp_path, dataset_path):
+    # what a sweep's trial restart does: the checkpoint folder was copied elsewhere (Ray Tune's storage), the run
+    # folder is gone; a new folder made from the copy resumes and ends as the uninterrupted run
+    import shutil
+
+    from sb3_road.training import restore_run_folder, train_run
+
+    config = tiny_run_config(dataset_path, deterministic=True)
+    reference = train_run(config, out=str(tmp_path / "reference"), progress_bar=False)
+    copies = tmp_path / "storage"
+
+    def keep_a_copy(path, result):
+        if os.path.basename(path) == checkpoint_name(10, 40):
+            shutil.copytree(path, copies / "checkpoint_000002")
+
+    train_run(config, out=str(tmp_path / "first"), progress_bar=False, on_checkpoint=keep_a_copy)
+    shutil.rmtree(tmp_path / "first")
+    out = restore_run_folder(str(copies / "checkpoint_000002"), str(tmp_path / "restored"))
+    assert os.listdir(os.path.join(out, "checkpoints")) == [checkpoint_name(10, 40)]
+    result = train_run(resume=out, progress_bar=False)
+    assert result.evaluations == reference.evaluations
+    for name in ("mixing_history.csv", "progress.csv"):
+        rows = [open(os.path.join(run, name)).read().splitlines() for run in (out, reference.out)]
+        if name == "progress.csv":  # wall-clock columns aside
+            header = rows[0][0].split(",")
+            keep = [i for i, key in enumerate(header) if not key.startswith("time/") or key.endswith("steps")]
+            rows = [[",".join(line.split(",")[i] for i in keep) for line in table] for table in rows]
+        assert rows[0] == rows[1], name
+    with pytest.raises(CheckpointError, match="not a complete checkpoint"):
+        restore_run_folder(str(tmp_path), str(tmp_path / "other"))
