@@ -68,7 +68,10 @@ def _add_train_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--algo", default=None, help="calql, cql, sac, td3 or tqc (default calql)")
     parser.add_argument("--dataset", default=None, metavar="ID|PATH", help="Minari id, Minari folder or .npz file")
     parser.add_argument(
-        "--mixing", default=None, metavar="SPEC", help="road, road:c=0.5, fixed:0.3, buffer, decreasing, uniform, ..."
+        "--mixing",
+        default=None,
+        metavar="SPEC",
+        help="road, road:c=0.5, fixed:0.3, buffer, decreasing, uniform, balanced-replay, ...",
     )
     parser.add_argument("--offline-steps", type=int, default=None, metavar="N", help="offline gradient steps")
     parser.add_argument("--online-steps", type=int, default=None, metavar="N", help="online environment steps")
@@ -92,6 +95,12 @@ def _add_train_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--max-q", type=float, default=None, metavar="Q", help="stop when a logged Q-value exceeds Q")
     parser.add_argument(
+        "--pretrained",
+        default=None,
+        metavar="DIR|ZIP",
+        help="fine-tune from the model of a pre-training run (a run folder made with --online-steps 0, or its model.zip)",
+    )
+    parser.add_argument(
         "-p", "--param", action="append", default=[], metavar="key=value", help="set any config key (repeatable)"
     )
     _add_common_run_arguments(parser)
@@ -103,10 +112,12 @@ def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
 
     overrides = parse_overrides(args.param)
     keys = ("algo", "dataset", "mixing", "offline_steps", "online_steps", "seed", "eval_every", "eval_episodes", "device")
-    for key in (*keys, "checkpoint_every", "deterministic", "max_q"):
+    for key in (*keys, "checkpoint_every", "deterministic", "max_q", "pretrained"):
         value = getattr(args, key)
         if value is not None:
             overrides[key] = value
+    if args.pretrained is not None:
+        overrides["pretrained"] = os.path.abspath(args.pretrained)  # the run folder records where it started from
     return overrides
 
 
@@ -139,7 +150,15 @@ def _run_train(args: argparse.Namespace) -> int:
             raise BadInput("--force only goes with --resume DIR (to resume with a changed configuration).")
         if args.config is None and args.env is None:
             raise BadInput("Give a CONFIG.yml or --env ID (and --dataset ID|PATH); see `sb3-road train --help`.")
-        resolved = resolve_config(args.config, overrides, args.env)  # fails early, before any folder is made
+        # fails early, before any folder is made
+        resolved = resolve_config(args.config, overrides, args.env, use_domain_defaults=True)
+        if resolved["defaults_from"] is not None:
+            print(
+                f"No CONFIG.yml: using the settings of {resolved['defaults_from']} for {resolved['env']} "
+                f"({resolved['offline_steps']} offline steps, {resolved['online_steps']} online steps; options and "
+                "-p key=value replace them).",
+                file=sys.stderr,
+            )
         out = args.out or default_out(resolved)
         result = train_run(resolved, out=out, progress_bar=not args.no_progress)
     print(format_summary(result))

@@ -51,9 +51,11 @@ RUN_DEFAULTS: dict[str, Any] = {
     "checkpoint_every": "auto",  # steps between two checkpoints in checkpoints/ (0: none; auto: see AUTO_CHECKPOINT)
     "deterministic": False,  # deterministic torch algorithms and one thread (same seed: same run, resumed or not)
     "max_q": None,  # stop when |a logged Q-value statistic| exceeds this (None: no bound)
+    "pretrained": None,  # a pre-training run folder (or its model.zip) to fine-tune from, see training.load_pretrained
     "env_kwargs": {},
     "policy": "MlpPolicy",
     "label": None,  # the method's name in plots (default: the mixing spec)
+    "defaults_from": None,  # the per-domain file whose entry filled in the settings (no config file given)
 }
 
 #: ``checkpoint_every: auto``: (every, minimum offline + online steps of a run that gets checkpoints at all).
@@ -65,6 +67,9 @@ ZOO_ALIASES = {"n_timesteps": "online_steps"}
 ZOO_IGNORED = ("n_envs", "normalize", "frame_stack", "env_wrapper", "vec_env_wrapper", "monitor_kwargs")
 #: The callback that carries the mixing spec in rl-zoo3 files.
 ZOO_MIXING_CALLBACK = "sb3_road.zoo.MixingSpecCallback"
+
+#: The buffer mode of the ``balanced-replay`` spec: a BalancedReplayBuffer and its BalancedReplayCallback.
+BALANCED_REPLAY_MODE = "balanced-replay"
 
 #: Arguments the run sets itself and that a configuration may not give.
 RESERVED = ("env", "seed", "device", "verbose", "tensorboard_log", "_init_setup_model")
@@ -78,7 +83,7 @@ class BuildInfo:
     :param config: the fully resolved configuration (JSON/YAML-safe values only)
     :param algorithm_kwargs: the keyword arguments given to the algorithm's constructor
     :param dataset: the offline dataset (``OfflineDataset``) or None
-    :param strategy: the mixing strategy object, or None (``buffer`` mode, or no MixedReplayBuffer)
+    :param strategy: the mixing strategy object, or None (``buffer`` mode, ``balanced-replay``, or no MixedReplayBuffer)
     :param make_env: a function that makes a fresh environment for evaluation
     """
 
@@ -435,10 +440,50 @@ def _read_zoo_callbacks(config: dict[str, Any]) -> None:
             config[key] = value
 
 
+#: The per-domain configuration files of CQL and Cal-QL (rl-zoo3 layout, in ``zoo_configs/``).
+DOMAIN_CONFIG_FILES = {"calql": "calql.yml", "cql": "cql.yml"}
+
+
+def zoo_configs_dir() -> str | None:
+    """
+    :return: the folder of the project's configuration files: ``zoo_configs/`` beside the package in a source
+        checkout, else the copy that ``pip install`` puts in ``<prefix>/share/sb3_road/zoo_configs``; None if neither
+    """
+    import sys
+
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    for folder in (os.path.join(here, "zoo_configs"), os.path.join(sys.prefix, "share", "sb3_road", "zoo_configs")):
+        if os.path.isdir(folder):
+            return folder
+    return None
+
+
+def domain_defaults(env_id: str | None, algo: str | None) -> tuple[dict[str, Any], str] | None:
+    """
+    The per-domain settings of ``zoo_configs/calql.yml`` (or ``cql.yml``) for an environment, which ``sb3-road train``
+    uses when no config file is given (as rl-zoo3 takes its hyper-parameters from its own files).
+
+    :param env_id: the environment id
+    :param algo: the algorithm name (``calql`` or ``cql``; others have no per-domain file)
+    :return: ``(flat config, file path)``, or None when there is no entry for ``env_id``
+    """
+    name = DOMAIN_CONFIG_FILES.get(str(algo or RUN_DEFAULTS["algo"]).lower())
+    folder = zoo_configs_dir()
+    if env_id is None or name is None or folder is None or not os.path.isfile(os.path.join(folder, name)):
+        return None
+    path = os.path.join(folder, name)
+    with open(path) as file:
+        content = yaml.safe_load(file) or {}
+    if env_id not in content:
+        return None
+    return load_config_file(path, env_id), path
+
+
 def resolve_config(
     config: "dict[str, Any] | str | os.PathLike | None" = None,
     overrides: dict[str, Any] | None = None,
     env_id: str | None = None,
+    use_domain_defaults: bool = False,
 ) -> dict[str, Any]:
     """
     Merge a config (dict or YAML path) with overrides and normalize it.
@@ -446,10 +491,18 @@ def resolve_config(
     :param config: a dict, a YAML path or None
     :param overrides: keys that replace the config's (CLI options, ``-p``)
     :param env_id: environment id (picks the entry of an rl-zoo3 file, and sets ``env``)
+    :param use_domain_defaults: with ``config=None``, start from :func:`domain_defaults` of the environment when it
+        has an entry (``sb3-road train --env ID`` without a config file); the result's ``defaults_from`` names the file
     :return: the resolved configuration
     """
     if config is None:
         base: dict[str, Any] = {}
+        found = None
+        if use_domain_defaults:
+            found = domain_defaults(env_id or (overrides or {}).get("env"), (overrides or {}).get("algo"))
+        if found is not None:
+            base, path = found
+            base["defaults_from"] = os.path.relpath(path, os.path.dirname(os.path.dirname(path)))
     elif isinstance(config, dict):
         base = copy.deepcopy(config)
         if _is_zoo_layout(base):
@@ -464,6 +517,16 @@ def resolve_config(
         base["env"] = env_id
     if "callback" in base:
         _read_zoo_callbacks(base)  # so that --mixing replaces the file's spec instead of clashing with it
+    for zoo_key, key in ZOO_ALIASES.items():
+        if zoo_key in base and key in (overrides or {}):
+            base.pop(zoo_key)  # --online-steps replaces the file's n_timesteps
+    lifted = {"dataset", "offline_fraction"} & set(overrides or {})
+    if lifted and base.get("replay_buffer_kwargs"):
+        # --dataset (or offline_fraction) replaces the one of the file's replay_buffer_kwargs
+        buffer_kwargs = base["replay_buffer_kwargs"]
+        if isinstance(buffer_kwargs, str):
+            buffer_kwargs = _restricted_eval(buffer_kwargs, "replay_buffer_kwargs")
+        base["replay_buffer_kwargs"] = {k: v for k, v in dict(buffer_kwargs).items() if k not in lifted}
     base.update(overrides or {})
     return normalize_config(base)
 
@@ -519,7 +582,8 @@ def mixing_from_spec(spec: str, seed: int | None = None) -> tuple[Any, str]:
 
     :param spec: e.g. ``road``, ``road:c=0.5``, ``fixed:0.3``, ``buffer``
     :param seed: seed of the strategy's random generator
-    :return: ``(strategy or None, buffer mode)``; ``buffer`` has no strategy and mode ``"buffer"``
+    :return: ``(strategy or None, buffer mode)``; ``buffer`` has no strategy and mode ``"buffer"``; ``balanced-replay``
+        gives its :class:`~sb3_road.mixing.BalancedReplaySettings` and mode ``"balanced-replay"``
     """
     if not isinstance(spec, str) or not spec:
         raise ValueError(f"The mixing spec must be a non-empty string such as 'road' or 'fixed:0.3', not {spec!r}.")
@@ -587,8 +651,17 @@ def build_model(
         ) from error
 
     strategy, mode = mixing_from_spec(resolved["mixing"], seed=resolved["seed"])
+    buffer_class: type = MixedReplayBuffer
     buffer_kwargs = dict(resolved.get("replay_buffer_kwargs") or {})
     buffer_kwargs.update(dataset=dataset, offline_fraction=float(resolved["offline_fraction"]), mode=mode)
+    balanced_replay = None
+    if mode == BALANCED_REPLAY_MODE:
+        # Balanced Replay: the buffer samples by priority, and its callback trains the density-ratio network
+        from sb3_road.common.balanced_replay import BalancedReplayBuffer
+
+        balanced_replay, strategy, buffer_class = strategy, None, BalancedReplayBuffer
+        buffer_kwargs.pop("offline_fraction")
+        buffer_kwargs.update(init_online_fraction=balanced_replay.init_online_fraction)
 
     skip = set(RUN_DEFAULTS) | {"replay_buffer_kwargs"}
     kwargs = {key: value for key, value in resolved.items() if key not in skip}
@@ -596,7 +669,7 @@ def build_model(
         kwargs["offline_steps"] = resolved["offline_steps"]
     if "train_freq" in kwargs and isinstance(kwargs["train_freq"], list):
         kwargs["train_freq"] = tuple(kwargs["train_freq"])
-    kwargs.update(replay_buffer_class=MixedReplayBuffer, replay_buffer_kwargs=buffer_kwargs)
+    kwargs.update(replay_buffer_class=buffer_class, replay_buffer_kwargs=buffer_kwargs)
     resolved_out = _plain(resolved)  # before the constructor, which fills policy_kwargs in place
     resolved_out["dataset"] = resolved["dataset"] if isinstance(resolved["dataset"], (str, os.PathLike)) else dataset.source
     try:
@@ -615,6 +688,8 @@ def build_model(
     callbacks = []
     if strategy is not None:
         callbacks.append(make_mixing_callback(strategy, resolved["mixing_kwargs"]))
+    if balanced_replay is not None:
+        callbacks.append(make_balanced_replay_callback(balanced_replay, resolved["mixing_kwargs"]))
     info = BuildInfo(
         config=resolved_out,
         algorithm_kwargs=kwargs,
@@ -659,6 +734,30 @@ def make_mixing_callback(strategy: Any, mixing_kwargs: dict[str, Any] | None = N
         return MixingCallback(strategy, **dict(mixing_kwargs or {}))
     except TypeError as error:
         raise ValueError(f"Bad mixing_kwargs {mixing_kwargs!r}: {error}") from error
+
+
+def make_balanced_replay_callback(settings: Any, mixing_kwargs: dict[str, Any] | None = None):
+    """
+    :param settings: the :class:`~sb3_road.mixing.BalancedReplaySettings` of a ``balanced-replay`` spec
+    :param mixing_kwargs: further keyword arguments of ``BalancedReplayCallback`` (``learning_rate``, ``batch_size``,
+        ``net_arch``)
+    :return: the callback that trains the density-ratio network and writes the priorities
+    """
+    from sb3_road.common.callbacks import BalancedReplayCallback
+
+    kwargs = dict(mixing_kwargs or {})
+    ignored = sorted(key for key in kwargs if key in ("update_every_episodes", "update_every_steps", "reward"))
+    if ignored:
+        # the config files set them for ROAD's callback; Balanced Replay updates at every gradient step
+        warnings.warn(f"balanced-replay has no update interval or reward: mixing_kwargs {', '.join(ignored)} ignored.")
+        for key in ignored:
+            kwargs.pop(key)
+    try:
+        return BalancedReplayCallback(temperature=settings.temperature, **kwargs)
+    except TypeError as error:
+        raise ValueError(
+            f"Bad mixing_kwargs {mixing_kwargs!r} for balanced-replay (it takes learning_rate, batch_size, net_arch): {error}"
+        ) from error
 
 
 def _plain(value: Any) -> Any:

@@ -11,6 +11,7 @@ The run folder (see ``docs/cli.md`` and ``docs/reliability.md``)::
     mixing_history.csv    step,m,reward: one row per choice of the mixing strategy
     checkpoints/ckpt-*/   the last complete checkpoint (sb3_road.common.checkpoints), for --resume
     mixing_state.json     the strategy's whole state at the end
+    balanced_replay.pt    with --mixing balanced-replay: the density-ratio network and its optimizer at the end
     model.zip             the final model
     events.out.tfevents.* TensorBoard logs
     summary.yml           the numbers of the final summary, with status: finished
@@ -21,6 +22,7 @@ uninterrupted run would have. Bad input is found before the folder is made, so i
 """
 
 import csv
+import inspect
 import math
 import os
 import shutil
@@ -60,6 +62,22 @@ RUNNING = "RUNNING"
 CHECKPOINTS = "checkpoints"
 #: Keys a resumed run may change without ``force``.
 RESUMABLE_KEYS = ("online_steps", "eval_every", "eval_episodes", "checkpoint_every", "device")
+#: Balanced Replay's density-ratio network and its optimizer (at the end of a run, and in each checkpoint)
+BALANCED_REPLAY_STATE = "balanced_replay.pt"
+
+#: Keys on which a fine-tuning run must agree with the pre-training run it starts from (``pretrained``).
+PRETRAINED_MUST_MATCH = (
+    "algo",
+    "env",
+    "env_kwargs",
+    "dataset",
+    "policy",
+    "policy_kwargs",
+    "gamma",
+    "reward_scale",
+    "reward_bias",
+    "replay_buffer_kwargs",
+)
 
 
 @dataclass
@@ -193,7 +211,7 @@ class EvalAndProgressCallback(BaseCallback):
 
     def _mixing_ratio(self) -> float | None:
         buffer = getattr(self.model, "replay_buffer", None)
-        if buffer is None or getattr(buffer, "mode", "mixed") == "buffer":
+        if buffer is None or getattr(buffer, "mode", "mixed") != "mixed":
             return None
         return float(buffer.offline_fraction)
 
@@ -223,7 +241,33 @@ class EvalAndProgressCallback(BaseCallback):
                 self._update_postfix()
         if self.eval_every > 0 and step % self.eval_every == 0 and step != self._last_eval_step:
             self.evaluate()
-        return True
+        # with train_freq=(1, "episode") SB3 would finish the episode past the budget: stop at it exactly
+        if step - self._start < self.total:
+            return True
+        self._keep_last_step()
+        return False
+
+    def _keep_last_step(self) -> None:
+        """
+        SB3's ``collect_rollouts`` stores a step's transition (and counts and logs an episode that ends there) after
+        the callbacks, and not at all when one of them stops training: do it here, so that stopping at the budget
+        loses no transition (these are the lines that follow ``callback.on_step()`` in SB3 2.9's loop).
+        """
+        model, found = self.model, self.locals
+        if not all(key in found for key in ("replay_buffer", "buffer_actions", "new_obs", "rewards", "dones", "infos")):
+            return
+        model._update_info_buffer(found["infos"], found["dones"])
+        model._store_transition(
+            found["replay_buffer"], found["buffer_actions"], found["new_obs"], found["rewards"], found["dones"], found["infos"]
+        )
+        model._update_current_progress_remaining(model.num_timesteps, model._total_timesteps)
+        model._on_step()
+        log_interval = found.get("log_interval")
+        for done in found["dones"]:
+            if done:
+                model._episode_num += 1
+                if log_interval is not None and model._episode_num % log_interval == 0:
+                    model._dump_logs()
 
     def _on_training_end(self) -> None:
         if self._last_eval_step != int(self.model.num_timesteps):
@@ -469,6 +513,81 @@ def restore_run_folder(checkpoint: str, out: str) -> str:
     return out
 
 
+# ---------------------------------------------------------------------------------------------- pre-trained models
+def _pretrained_source(path: str) -> tuple[str, dict[str, Any] | None]:
+    """:return: the model zip of ``path`` (a run folder or a zip) and the run's config.yml (None for a bare zip)"""
+    if os.path.isdir(path):
+        zip_path = os.path.join(path, "model.zip")
+        config_path = os.path.join(path, "config.yml")
+        if not os.path.isfile(zip_path):
+            raise ValueError(f"pretrained={path!r} is a folder without model.zip; give a finished pre-training run folder.")
+        saved = None
+        if os.path.isfile(config_path):
+            with open(config_path) as file:
+                saved = yaml.safe_load(file)
+        return zip_path, saved
+    if os.path.isfile(path) and path.endswith(".zip"):
+        return path, None
+    raise ValueError(f"pretrained={path!r}: no such run folder or model .zip.")
+
+
+def load_pretrained(model: Any, path: str, config: dict[str, Any]) -> int:
+    """
+    Start a fine-tuning run from a saved pre-training run, so that several fine-tuning runs (one per mixing
+    strategy, say) share one offline pre-training. Everything that pre-training learned is copied: the networks,
+    their optimizers' states, the entropy coefficient and the Lagrange multiplier (``log_alpha_prime``), and the
+    counters of gradient steps. The online state (replay buffer, environment steps) starts fresh.
+
+    :param model: the freshly built model of the fine-tuning run
+    :param path: the pre-training run folder (``sb3-road train ... --online-steps 0``) or its ``model.zip``
+    :param config: the fine-tuning run's resolved configuration; with a run folder, the keys of
+        :data:`PRETRAINED_MUST_MATCH` must equal the pre-training run's
+    :return: the number of offline gradient steps the pre-trained model has done
+    :raises ValueError: when the two runs do not fit together
+    """
+    from stable_baselines3.common.save_util import load_from_zip_file, recursive_setattr
+
+    zip_path, saved = _pretrained_source(path)
+    if saved is not None:
+        defaults = {
+            name: parameter.default
+            for name, parameter in inspect.signature(type(model).__init__).parameters.items()
+            if parameter.default is not inspect.Parameter.empty
+        }
+
+        def effective(values: dict[str, Any], key: str) -> Any:
+            return _plain_value(values.get(key, defaults.get(key)))
+
+        differ = [key for key in PRETRAINED_MUST_MATCH if effective(saved, key) != effective(config, key)]
+        if differ:
+            details = "; ".join(f"{key}: {saved.get(key)!r} there, {config.get(key)!r} here" for key in differ)
+            raise ValueError(f"pretrained={path!r} was trained with other settings ({details}); use the same values.")
+    data, params, variables = load_from_zip_file(zip_path, device=model.device)
+    if data is None or params is None:
+        raise ValueError(f"pretrained={path!r}: {zip_path} holds no model parameters.")
+    if int(data.get("num_timesteps", 0)) > 0:
+        raise ValueError(
+            f"pretrained={path!r} has already fine-tuned {data['num_timesteps']} online steps; give a pre-training run "
+            "(made with --online-steps 0)."
+        )
+    try:
+        model.set_parameters(params, exact_match=True, device=model.device)
+    except (RuntimeError, ValueError) as error:
+        raise ValueError(f"pretrained={path!r} does not fit this model (other networks or spaces?): {error}") from error
+    for name, value in (variables or {}).items():
+        recursive_setattr(model, f"{name}.data", value.data)
+    model._n_updates = int(data.get("_n_updates", 0))
+    model._n_offline_updates = int(data.get("_n_offline_updates", 0))
+    return model._n_offline_updates
+
+
+def _plain_value(value: Any) -> Any:
+    """Compare configs as YAML reads them back (tuples are lists, missing dicts are empty)."""
+    if value is None:
+        return None
+    return yaml.safe_load(yaml.safe_dump(value)) or None
+
+
 # ---------------------------------------------------------------------------------------------- the run
 def train_run(
     config: "dict[str, Any] | str | None" = None,
@@ -538,10 +657,13 @@ def _run(
     from stable_baselines3.common.logger import Logger
     from stable_baselines3.common.monitor import Monitor
 
+    from sb3_road.common.callbacks import BalancedReplayCallback, MixingCallback
+
     make_env = make_env_factory(resolved["env"], resolved["env_kwargs"])
     model, callbacks, info = build_model(resolved, env=ResumableEnv(Monitor(make_env())), verbose=verbose)
     resolved = info.config
-    mixing_callback = callbacks[0] if callbacks else None
+    mixing_callback = next((callback for callback in callbacks if isinstance(callback, MixingCallback)), None)
+    balanced_replay = next((callback for callback in callbacks if isinstance(callback, BalancedReplayCallback)), None)
     if mixing_callback is not None:  # its checks of the buffer and the reward, before any folder is made
         model.set_logger(Logger(folder=None, output_formats=[]))
         mixing_callback.init_callback(model)
@@ -551,6 +673,13 @@ def _run(
     checkpoint = latest_checkpoint(checkpoints) if resuming else None
     if resuming:
         _check_not_running(out)
+    if checkpoint is None and resolved["pretrained"] is not None:
+        done = load_pretrained(model, resolved["pretrained"], resolved)
+        if done > resolved["offline_steps"]:
+            raise ValueError(
+                f"pretrained={resolved['pretrained']!r} did {done} offline steps, more than offline_steps="
+                f"{resolved['offline_steps']}; set offline_steps={done}."
+            )
     if checkpoint is not None:
         manifest = read_manifest(checkpoint)
         if finished_before and manifest["num_timesteps"] >= resolved["online_steps"]:
@@ -598,6 +727,9 @@ def _run(
             ) from error
         run_state.update(restored["run_state"])
         result.evaluations = list(run_state["evaluations"])
+        balanced_replay_state = os.path.join(checkpoint, BALANCED_REPLAY_STATE)
+        if balanced_replay is not None and os.path.isfile(balanced_replay_state):
+            balanced_replay.load_state(balanced_replay_state)
     earlier_wall_time = float(run_state["wall_time"])
     monitor = EvalAndProgressCallback(evaluator, resolved["eval_every"], 0, result, progress_bar)
     monitor.init_callback(model)
@@ -605,6 +737,8 @@ def _run(
 
     def save() -> str:
         run_state["wall_time"] = earlier_wall_time + time.time() - start_time
+        if balanced_replay is not None:  # copied into the checkpoint with the logs
+            balanced_replay.save_state(os.path.join(out, BALANCED_REPLAY_STATE))
         return _save_run_checkpoint(
             out, model, mixing_callback, evaluator, result, run_state, monitor, dataset_hash, on_checkpoint
         )
@@ -646,6 +780,8 @@ def _run(
     os.replace(partial, os.path.join(out, "model.zip"))
     if mixing_callback is not None:
         mixing_callback.save_mixing_state(os.path.join(out, "mixing_state.json"))
+    if balanced_replay is not None:
+        balanced_replay.save_state(os.path.join(out, BALANCED_REPLAY_STATE))
     save()  # the final state, so that --resume can extend the run with its replay buffer
     model.logger.close()
     result.wall_time = earlier_wall_time + time.time() - start_time
@@ -748,7 +884,10 @@ def _write_checkpoint(
         mixing_callback,
         eval_envs=[evaluator.env],
         run_state=run_state,
-        files={name: os.path.join(out, name) for name in ("config.yml", "progress.csv", "mixing_history.csv")},
+        files={
+            name: os.path.join(out, name)
+            for name in ("config.yml", "progress.csv", "mixing_history.csv", BALANCED_REPLAY_STATE)
+        },
         dataset_hash=dataset_hash,
     )
 

@@ -7,7 +7,8 @@ A checkpoint is one folder. It holds:
   ``alpha'``), the torch variables (``log_ent_coef``, ``log_alpha_prime``) and the algorithm's counters
   (``num_timesteps``, ``_n_updates``, ``_n_offline_updates``, ``_episode_num``, the last observation, ...);
 - ``replay_buffer.npz``: the online part of the replay buffer (the filled rows, with the online returns-to-go of a
-  :class:`~sb3_road.common.buffers.MixedReplayBuffer`). The offline data is never copied: it is read again from
+  :class:`~sb3_road.common.buffers.MixedReplayBuffer`); a buffer class may name more of its attributes to keep in
+  ``checkpoint_attributes`` (they go into ``state.pkl``). The offline data is never copied: it is read again from
   its source, and :func:`dataset_checksum` tells whether it is still the same;
 - ``mixing_state.json``: the mixing callback's :meth:`~sb3_road.common.callbacks.MixingCallback.state_dict`
   (the strategy's values, counts, history and random state);
@@ -425,7 +426,9 @@ def save_checkpoint(
             _write_with(os.path.join(staging, "mixing_state.json"), lambda f: f.write(json.dumps(mixing)), mode="w")
 
         logger = getattr(model, "_logger", None)
+        extras = getattr(buffer, "checkpoint_attributes", ())  # a buffer's own sampling state (Balanced Replay's tree)
         state = {
+            "buffer_extras": {name: copy.deepcopy(getattr(buffer, name)) for name in extras if hasattr(buffer, name)},
             "python": random.getstate(),
             "numpy": np.random.get_state(),
             "torch": th.get_rng_state(),
@@ -566,6 +569,8 @@ def load_checkpoint(
 
     with open(os.path.join(path, "state.pkl"), "rb") as file:
         state = pickle.load(file)
+    for name, value in state.get("buffer_extras", {}).items():
+        setattr(buffer, name, value)
     exact = _restore_envs(model, state["envs"])
     if not exact:
         warnings.warn(
