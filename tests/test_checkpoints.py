@@ -192,14 +192,17 @@ def test_resume_refuses_a_run_that_is_still_running(tmp_path, dataset_path):
     assert not (out / RUNNING).exists() and result.evaluations[-1][0] == 40
 
 
-def test_a_run_goes_on_from_a_copied_checkpoint_alone(tmp_path, dataset_path):
+@pytest.mark.parametrize("mixing", ["road", "balanced-replay"])
+def test_a_run_goes_on_from_a_copied_checkpoint_alone(tmp_path, dataset_path, mixing):
     # what a sweep's trial restart does: the checkpoint folder was copied elsewhere (Ray Tune's storage), the run
     # folder is gone; a new folder made from the copy resumes and ends as the uninterrupted run
     import shutil
 
     from sb3_road.training import restore_run_folder, train_run
 
-    config = tiny_run_config(dataset_path, deterministic=True)
+    config = tiny_run_config(dataset_path, deterministic=True, mixing=mixing)
+    if mixing == "balanced-replay":
+        config["mixing_kwargs"] = {"batch_size": 16}
     reference = train_run(config, out=str(tmp_path / "reference"), progress_bar=False)
     copies = tmp_path / "storage"
 
@@ -213,7 +216,11 @@ def test_a_run_goes_on_from_a_copied_checkpoint_alone(tmp_path, dataset_path):
     assert os.listdir(os.path.join(out, "checkpoints")) == [checkpoint_name(10, 40)]
     result = train_run(resume=out, progress_bar=False)
     assert result.evaluations == reference.evaluations
-    for name in ("mixing_history.csv", "progress.csv"):
+    expected, got = (CalQL.load(os.path.join(run, "model.zip")).policy.state_dict() for run in (reference.out, out))
+    assert all(th.equal(expected[k], got[k]) for k in expected)
+    # Balanced Replay's callback drops, when learn() starts, the batches drawn before it (not rescored): its br/
+    # statistics of the next update differ after a resume, its weights and evaluations do not
+    for name in ("mixing_history.csv", "progress.csv") if mixing != "balanced-replay" else ():
         rows = [open(os.path.join(run, name)).read().splitlines() for run in (out, reference.out)]
         if name == "progress.csv":  # wall-clock columns aside
             header = rows[0][0].split(",")
