@@ -25,6 +25,7 @@ import csv
 import inspect
 import math
 import os
+import re
 import shutil
 import socket
 import time
@@ -378,6 +379,31 @@ def _remove_dead_staging(out: str) -> None:
             shutil.rmtree(os.path.join(parent, entry), ignore_errors=True)
 
 
+_PARTIAL_FILE = re.compile(r"(\.tmp-(?P<a>\d+)$)|(^\.model-(?P<b>\d+)\.zip$)|(^\.write-test-(?P<c>\d+)$)")
+
+
+def _remove_dead_partial_files(out: str) -> None:
+    """Remove the files that a killed process of this run was writing (``NAME.tmp-PID``, ``.model-PID.zip``)."""
+    if not os.path.isdir(out):
+        return
+    for name in os.listdir(out):
+        match = _PARTIAL_FILE.search(name)
+        if match is None:
+            continue
+        pid = int(match.group("a") or match.group("b") or match.group("c"))
+        if pid == os.getpid():
+            continue
+        try:
+            os.kill(pid, 0)
+            continue  # a live process of the same pid number: leave it
+        except ProcessLookupError:
+            pass
+        except PermissionError:  # pragma: no cover
+            continue
+        path = os.path.join(out, name)
+        shutil.rmtree(path, ignore_errors=True) if os.path.isdir(path) else os.remove(path)
+
+
 def _make_out_dir(out: str, model: Any, checkpoint_every: int, online_steps: int) -> bool:
     """
     Make the run folder and check, before any training, that it can be written and that its disk has room for the
@@ -696,6 +722,7 @@ def _run(
         raise ValueError(f"--resume {out}: the run has no checkpoint to continue from ({CHECKPOINTS}/ is empty).")
 
     _remove_dead_staging(out)
+    _remove_dead_partial_files(out)
     _make_out_dir(out, model, every, resolved["online_steps"])
     started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     marker = f"pid {os.getpid()}\nhost {socket.gethostname()}\nstarted {started}\n"

@@ -188,8 +188,12 @@ def test_resume_refuses_a_run_that_is_still_running(tmp_path, dataset_path):
     finally:
         sleeper.kill()
         sleeper.wait()
+    # what a kill in the middle of writing a file leaves behind
+    (out / "mixing_history.csv.tmp-999999999").write_text("half")
+    (out / ".model-999999999.zip").write_bytes(b"half")
     result = train_run(resume=str(out), overrides={"online_steps": 40}, progress_bar=False)  # its process is gone
     assert not (out / RUNNING).exists() and result.evaluations[-1][0] == 40
+    assert not [name for name in os.listdir(out) if "999999999" in name]
 
 
 @pytest.mark.parametrize("mixing", ["road", "balanced-replay"])
