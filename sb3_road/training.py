@@ -11,7 +11,7 @@ The run folder (see ``docs/cli.md`` and ``docs/reliability.md``)::
     mixing_history.csv    step,m,reward: one row per choice of the mixing strategy
     checkpoints/ckpt-*/   the last complete checkpoint (sb3_road.common.checkpoints), for --resume
     mixing_state.json     the strategy's whole state at the end
-    balanced_replay.pt    with --mixing balanced-replay: the density-ratio network and its optimizer
+    balanced_replay.pt    with --mixing balanced-replay: the density-ratio network and its optimizer at the end
     model.zip             the final model
     events.out.tfevents.* TensorBoard logs
     summary.yml           the numbers of the final summary, with status: finished
@@ -25,6 +25,7 @@ import csv
 import inspect
 import math
 import os
+import re
 import shutil
 import socket
 import time
@@ -62,7 +63,7 @@ RUNNING = "RUNNING"
 CHECKPOINTS = "checkpoints"
 #: Keys a resumed run may change without ``force``.
 RESUMABLE_KEYS = ("online_steps", "eval_every", "eval_episodes", "checkpoint_every", "device")
-#: Balanced Replay's density-ratio network and its optimizer (in the run folder and in each checkpoint)
+#: Balanced Replay's density-ratio network and its optimizer (at the end of a run, and in each checkpoint)
 BALANCED_REPLAY_STATE = "balanced_replay.pt"
 
 #: Keys on which a fine-tuning run must agree with the pre-training run it starts from (``pretrained``).
@@ -251,28 +252,38 @@ class EvalAndProgressCallback(BaseCallback):
                 self._update_postfix()
         if self.eval_every > 0 and step % self.eval_every == 0 and step != self._last_eval_step:
             self.evaluate()
-        if step - self._start >= self.total and self._collects_whole_episodes():
-            # SB3 would run on to the end of the episode, past the run's budget: stop at it exactly
-            self._store_last_transition()
-            return False
-        return True
+        # with train_freq=(1, "episode") SB3 would finish the episode past the budget: stop at it exactly (with step
+        # rollouts SB3 stops there itself, after the step's gradient steps)
+        if step - self._start < self.total or not self._collects_whole_episodes():
+            return True
+        self._keep_last_step()
+        return False
+
+    def _keep_last_step(self) -> None:
+        """
+        SB3's ``collect_rollouts`` stores a step's transition (and counts and logs an episode that ends there) after
+        the callbacks, and not at all when one of them stops training: do it here, so that stopping at the budget
+        loses no transition (these are the lines that follow ``callback.on_step()`` in SB3 2.9's loop).
+        """
+        model, found = self.model, self.locals
+        if not all(key in found for key in ("replay_buffer", "buffer_actions", "new_obs", "rewards", "dones", "infos")):
+            return
+        model._update_info_buffer(found["infos"], found["dones"])
+        model._store_transition(
+            found["replay_buffer"], found["buffer_actions"], found["new_obs"], found["rewards"], found["dones"], found["infos"]
+        )
+        model._update_current_progress_remaining(model.num_timesteps, model._total_timesteps)
+        model._on_step()
+        log_interval = found.get("log_interval")
+        for done in found["dones"]:
+            if done:
+                model._episode_num += 1
+                if log_interval is not None and model._episode_num % log_interval == 0:
+                    model._dump_logs()
 
     def _collects_whole_episodes(self) -> bool:
         train_freq = getattr(self.model, "train_freq", None)
         return getattr(getattr(train_freq, "unit", None), "value", None) == "episode"
-
-    def _store_last_transition(self) -> None:
-        """
-        Keep the transition of this step, which SB3 stores only after the callbacks have returned: stopping here
-        would otherwise lose it (the online buffer would hold one transition fewer than the steps taken).
-        """
-        model, local = self.model, self.locals
-        if "buffer_actions" not in local:  # not called from SB3's collect_rollouts
-            return
-        model._update_info_buffer(local["infos"], local["dones"])
-        model._store_transition(
-            model.replay_buffer, local["buffer_actions"], local["new_obs"], local["rewards"], local["dones"], local["infos"]
-        )
 
     def _on_training_end(self) -> None:
         if self._last_eval_step != int(self.model.num_timesteps):
@@ -383,6 +394,31 @@ def _remove_dead_staging(out: str) -> None:
             shutil.rmtree(os.path.join(parent, entry), ignore_errors=True)
 
 
+_PARTIAL_FILE = re.compile(r"(\.tmp-(?P<a>\d+)$)|(^\.model-(?P<b>\d+)\.zip$)|(^\.write-test-(?P<c>\d+)$)")
+
+
+def _remove_dead_partial_files(out: str) -> None:
+    """Remove the files that a killed process of this run was writing (``NAME.tmp-PID``, ``.model-PID.zip``)."""
+    if not os.path.isdir(out):
+        return
+    for name in os.listdir(out):
+        match = _PARTIAL_FILE.search(name)
+        if match is None:
+            continue
+        pid = int(match.group("a") or match.group("b") or match.group("c"))
+        if pid == os.getpid():
+            continue
+        try:
+            os.kill(pid, 0)
+            continue  # a live process of the same pid number: leave it
+        except ProcessLookupError:
+            pass
+        except PermissionError:  # pragma: no cover
+            continue
+        path = os.path.join(out, name)
+        shutil.rmtree(path, ignore_errors=True) if os.path.isdir(path) else os.remove(path)
+
+
 def _make_out_dir(out: str, model: Any, checkpoint_every: int, online_steps: int) -> bool:
     """
     Make the run folder and check, before any training, that it can be written and that its disk has room for the
@@ -488,6 +524,34 @@ class _RolloutStartGuard(BaseCallback):
 
     def _on_step(self) -> bool:
         return True
+
+
+def restore_run_folder(checkpoint: str, out: str) -> str:
+    """
+    Make a run folder from a checkpoint folder alone (for instance the copy that Ray Tune hands a restarted trial),
+    so that ``train_run(resume=out)`` goes on from that checkpoint. A checkpoint holds the run's ``config.yml``,
+    ``progress.csv`` and ``mixing_history.csv`` as they stood.
+
+    :param checkpoint: a complete checkpoint folder, under any name
+    :param out: the run folder to make (must not exist, or be empty)
+    :return: ``out``
+    :raises CheckpointError: when ``checkpoint`` is not a complete checkpoint of a run
+    """
+    manifest = read_manifest(checkpoint)
+    if not os.path.isfile(os.path.join(checkpoint, "config.yml")):
+        raise CheckpointError(f"The checkpoint {checkpoint} holds no config.yml: it was not written by a run (train_run).")
+    check_out_dir(out)
+    folder = os.path.join(out, CHECKPOINTS)
+    os.makedirs(folder, exist_ok=True)
+    shutil.copytree(
+        checkpoint, os.path.join(folder, checkpoint_name(manifest["offline_gradient_steps"], manifest["num_timesteps"]))
+    )
+    for name in ("config.yml", "progress.csv", "mixing_history.csv"):
+        if os.path.isfile(os.path.join(checkpoint, name)):
+            shutil.copyfile(os.path.join(checkpoint, name), os.path.join(out, name))
+    with open(os.path.join(out, RUNNING), "w") as file:
+        file.write(f"restored from {os.path.abspath(checkpoint)}\n")
+    return out
 
 
 # ---------------------------------------------------------------------------------------------- pre-trained models
@@ -655,6 +719,13 @@ def _run(
     checkpoint = latest_checkpoint(checkpoints) if resuming else None
     if resuming:
         _check_not_running(out)
+    if checkpoint is None and resolved["pretrained"] is not None:
+        done = load_pretrained(model, resolved["pretrained"], resolved)
+        if done > resolved["offline_steps"]:
+            raise ValueError(
+                f"pretrained={resolved['pretrained']!r} did {done} offline steps, more than offline_steps="
+                f"{resolved['offline_steps']}; set offline_steps={done}."
+            )
     if checkpoint is not None:
         manifest = read_manifest(checkpoint)
         if finished_before and manifest["num_timesteps"] >= resolved["online_steps"]:
@@ -679,6 +750,7 @@ def _run(
             )
 
     _remove_dead_staging(out)
+    _remove_dead_partial_files(out)
     _make_out_dir(out, model, every, resolved["online_steps"])
     started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     marker = f"pid {os.getpid()}\nhost {socket.gethostname()}\nstarted {started}\n"
@@ -710,9 +782,9 @@ def _run(
             ) from error
         run_state.update(restored["run_state"])
         result.evaluations = list(run_state["evaluations"])
-        br_state = os.path.join(checkpoint, BALANCED_REPLAY_STATE)
-        if balanced_replay is not None and os.path.isfile(br_state):
-            balanced_replay.load_state(br_state)
+        balanced_replay_state = os.path.join(checkpoint, BALANCED_REPLAY_STATE)
+        if balanced_replay is not None and os.path.isfile(balanced_replay_state):
+            balanced_replay.load_state(balanced_replay_state)
     earlier_wall_time = float(run_state["wall_time"])
     monitor = EvalAndProgressCallback(evaluator, resolved["eval_every"], 0, result, progress_bar, on_evaluation)
     monitor.init_callback(model)
@@ -763,6 +835,8 @@ def _run(
     os.replace(partial, os.path.join(out, "model.zip"))
     if mixing_callback is not None:
         mixing_callback.save_mixing_state(os.path.join(out, "mixing_state.json"))
+    if balanced_replay is not None:
+        balanced_replay.save_state(os.path.join(out, BALANCED_REPLAY_STATE))
     save()  # the final state, so that --resume can extend the run with its replay buffer
     model.logger.close()
     result.wall_time = earlier_wall_time + time.time() - start_time
@@ -867,8 +941,7 @@ def _write_checkpoint(
         run_state=run_state,
         files={
             name: os.path.join(out, name)
-            for name in ("progress.csv", "mixing_history.csv", BALANCED_REPLAY_STATE)
-            if name != BALANCED_REPLAY_STATE or os.path.isfile(os.path.join(out, name))
+            for name in ("config.yml", "progress.csv", "mixing_history.csv", BALANCED_REPLAY_STATE)
         },
         dataset_hash=dataset_hash,
     )

@@ -211,8 +211,9 @@ def test_bad_input_row(tmp_path, local_minari_store, monkeypatch, capsys, name, 
     code = main(argv)
     err = capsys.readouterr().err.strip()
     assert code == 2, err
-    # one line from sb3-road (gymnasium-robotics prints a warning of its own when its Adroit envs are imported)
-    lines = [line for line in err.splitlines() if "AdroitHand" not in line]
+    # one error line (gymnasium-robotics prints a warning when its Adroit envs are imported, and a run without a
+    # config file says which per-domain defaults it uses)
+    lines = [line for line in err.splitlines() if "AdroitHand" not in line and not line.startswith("No CONFIG.yml")]
     assert len(lines) == 1 and ": error: " in lines[0] and "Traceback" not in err, err
     assert message in lines[0], err
     assert not (tmp_path / "run").exists()

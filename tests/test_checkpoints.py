@@ -33,8 +33,7 @@ def make_model(dataset_path, seed=3):
         batch_size=16,
         cql_n_actions=2,
         learning_starts=50,  # steps 37 to 50 act with the action space's own random generator
-        train_freq=1,  # counts in steps: learn(37) stops mid-episode (the default loop collects whole episodes)
-        gradient_steps=1,
+        train_freq=1,  # rollouts of one step: learn(37) stops in the middle of an episode
         cql_lagrange=True,  # a Lagrange multiplier and its optimizer to restore
         policy_kwargs=dict(net_arch=[16, 16]),
         seed=seed,
@@ -189,5 +188,48 @@ def test_resume_refuses_a_run_that_is_still_running(tmp_path, dataset_path):
     finally:
         sleeper.kill()
         sleeper.wait()
+    # what a kill in the middle of writing a file leaves behind
+    (out / "mixing_history.csv.tmp-999999999").write_text("half")
+    (out / ".model-999999999.zip").write_bytes(b"half")
     result = train_run(resume=str(out), overrides={"online_steps": 40}, progress_bar=False)  # its process is gone
     assert not (out / RUNNING).exists() and result.evaluations[-1][0] == 40
+    assert not [name for name in os.listdir(out) if "999999999" in name]
+
+
+@pytest.mark.parametrize("mixing", ["road", "balanced-replay"])
+def test_a_run_goes_on_from_a_copied_checkpoint_alone(tmp_path, dataset_path, mixing):
+    # what a sweep's trial restart does: the checkpoint folder was copied elsewhere (Ray Tune's storage), the run
+    # folder is gone; a new folder made from the copy resumes and ends as the uninterrupted run
+    import shutil
+
+    from sb3_road.training import restore_run_folder, train_run
+
+    config = tiny_run_config(dataset_path, deterministic=True, mixing=mixing)
+    if mixing == "balanced-replay":
+        config["mixing_kwargs"] = {"batch_size": 16}
+    reference = train_run(config, out=str(tmp_path / "reference"), progress_bar=False)
+    copies = tmp_path / "storage"
+
+    def keep_a_copy(path, result):
+        if os.path.basename(path) == checkpoint_name(10, 40):
+            shutil.copytree(path, copies / "checkpoint_000002")
+
+    train_run(config, out=str(tmp_path / "first"), progress_bar=False, on_checkpoint=keep_a_copy)
+    shutil.rmtree(tmp_path / "first")
+    out = restore_run_folder(str(copies / "checkpoint_000002"), str(tmp_path / "restored"))
+    assert os.listdir(os.path.join(out, "checkpoints")) == [checkpoint_name(10, 40)]
+    result = train_run(resume=out, progress_bar=False)
+    assert result.evaluations == reference.evaluations
+    expected, got = (CalQL.load(os.path.join(run, "model.zip")).policy.state_dict() for run in (reference.out, out))
+    assert all(th.equal(expected[k], got[k]) for k in expected)
+    # Balanced Replay's callback drops, when learn() starts, the batches drawn before it (not rescored): its br/
+    # statistics of the next update differ after a resume, its weights and evaluations do not
+    for name in ("mixing_history.csv", "progress.csv") if mixing != "balanced-replay" else ():
+        rows = [open(os.path.join(run, name)).read().splitlines() for run in (out, reference.out)]
+        if name == "progress.csv":  # wall-clock columns aside
+            header = rows[0][0].split(",")
+            keep = [i for i, key in enumerate(header) if not key.startswith("time/") or key.endswith("steps")]
+            rows = [[",".join(line.split(",")[i] for i in keep) for line in table] for table in rows]
+        assert rows[0] == rows[1], name
+    with pytest.raises(CheckpointError, match="not a complete checkpoint"):
+        restore_run_folder(str(tmp_path), str(tmp_path / "other"))

@@ -157,6 +157,9 @@ class BalancedReplayBuffer(MixedReplayBuffer):
         ``mode`` and ``offline_fraction`` do not apply
     """
 
+    #: the sampling state that a checkpoint keeps besides the online rows (sb3_road.common.checkpoints)
+    checkpoint_attributes = ("tree", "_unscored", "_n_unscored", "_sampled", "last_offline_fraction")
+
     def __init__(
         self,
         buffer_size: int,
