@@ -111,6 +111,21 @@ MUTANTS = [
         "q_random = self._bound_policy_q_values(q_values[:, :, 1 : 1 + n], mc_returns)[0]\n",
         ("tests/test_cql.py",),
     ),
+    Mutant(
+        "no-alpha-prime-step",
+        CQL,
+        "self.alpha_prime_optimizer.step()",
+        "pass",
+        ("tests/test_save_load.py",),
+    ),
+    # the bf16 path
+    Mutant(
+        "bf16-never-runs",
+        "sb3_road/cql/policies.py",
+        "th.bfloat16 if self.use_bf16 else th.float32,",
+        "th.float32,",
+        ("tests/test_speed_paths.py",),
+    ),
     # the online returns
     Mutant(
         "online-returns-ignore-the-ring",

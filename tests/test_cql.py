@@ -106,11 +106,18 @@ def test_calql_bound_touches_only_the_policy_action_terms(point_env, point_datas
     q_policy = expected_q[:, :, 4:]
     raised = (q_policy < lower[None, :, None]).mean()
     assert bound_rate.item() == pytest.approx(raised)
-    # random actions are never bounded: lowering only their Q-values changes the Cal-QL penalty
+    # random actions are never bounded: with Q-values of the random actions far below the bound, the penalty of
+    # every row still has their own (unraised) terms, and equals the hand computation that leaves them as they are
     shifted = q.clone()
     shifted[:, :, 1:4] -= 100.0
-    changed, _, _ = calql._conservative_penalty(shifted, *args[1:], th.as_tensor(lower[:, None]))
-    assert not th.allclose(changed, difference)
+    changed, _, _ = calql._conservative_penalty(shifted, *args[1:], th.as_tensor(np.full((4, 1), 50.0, dtype=np.float32)))
+    q_shifted = shifted.detach().numpy()
+    unbounded_random = _manual_penalty(q_shifted, log_pi_current, log_pi_next, 3, 2, 1.0, True, lower_bound=np.full(4, 50.0))
+    all_bounded = q_shifted.copy()
+    all_bounded[:, :, 1:4] = np.maximum(all_bounded[:, :, 1:4], 50.0)
+    bounded_random = _manual_penalty(all_bounded, log_pi_current, log_pi_next, 3, 2, 1.0, True, lower_bound=np.full(4, 50.0))
+    np.testing.assert_allclose(changed.detach().numpy(), unbounded_random, rtol=1e-5)
+    assert np.abs(bounded_random - unbounded_random).min() > 0.5  # bounding them would show
 
 
 @pytest.mark.parametrize("gap,direction", [(-100.0, 1), (1e6, -1)])
@@ -178,6 +185,8 @@ def test_bf16_precision_keeps_fp32_outputs_close(point_env, point_dataset):
     fast = model.critic.q_values(th.as_tensor(obs), th.as_tensor(actions))
     assert fast.dtype == th.float32
     assert (fast - reference).abs().max() < 0.05 * reference.abs().max() + 1e-2
+    # bf16 did run: the hidden layers' rounding shows, far above fp32's
+    assert (fast - reference).abs().max() > 1e-4 * reference.abs().max()
     with pytest.raises(ValueError, match="precision must be"):
         CQL("MlpPolicy", point_env, replay_buffer_kwargs=dict(dataset=point_dataset), precision="fp16")
 
@@ -239,8 +248,14 @@ def test_calql_refuses_normalized_rewards(point_dataset):
 
 
 def test_a_new_learn_abandons_the_episode_in_progress(point_dataset):
-    model = _model(CalQL, PointEnv(max_steps=50), point_dataset, batch_size=8, cql_n_actions=2)
+    # the goal is out of reach in 10 steps of 0.2: every episode of this env ends by its 12-step time limit
+    model = _model(CalQL, PointEnv(max_steps=12), point_dataset, batch_size=8, cql_n_actions=2)
+    buffer = model.replay_buffer
     model.learn(10)
-    assert model.replay_buffer._episode_lengths[0] == 10
-    model.learn(5)  # reset_num_timesteps=True resets the env: the 10 steps never get returns
-    assert np.isneginf(model.replay_buffer.mc_returns[:15, 0]).all()
+    assert buffer._episode_lengths[0] == 10 and np.isneginf(buffer.mc_returns[:10, 0]).all()
+    model.learn(12)  # reset_num_timesteps=True resets the env; the new episode ends at its 12th step
+    assert buffer.pos == 22 and buffer.timeouts[21, 0]
+    # the new episode, and only it, got its returns: the 10 abandoned steps are not taken as its beginning
+    assert np.isfinite(buffer.mc_returns[10:22, 0]).all()
+    assert np.isneginf(buffer.mc_returns[:10, 0]).all()
+    assert buffer._episode_lengths[0] == 0

@@ -43,7 +43,8 @@ def test_save_load_round_trip_with_lagrange(tmp_path, point_env, cls):
     )
     model.pretrain(5)
     model.learn(10)
-    assert model.log_alpha_prime.item() != 0.0
+    # log(alpha') starts at 1.0; with a target gap far below the regulariser it grows at every step
+    assert model.log_alpha_prime.item() > 1.0 + 1e-3
     path = tmp_path / "model.zip"
     model.save(path)
     # the offline arrays are not in the archive
@@ -59,15 +60,20 @@ def test_save_load_round_trip_with_lagrange(tmp_path, point_env, cls):
         loaded.alpha_prime_optimizer.state_dict()["state"][0]["step"]
         == model.alpha_prime_optimizer.state_dict()["state"][0]["step"]
     )
-    for (name, a), (_, b) in zip(model.policy.state_dict().items(), loaded.policy.state_dict().items()):
-        assert th.equal(a, b), name
+    saved, restored = model.policy.state_dict(), loaded.policy.state_dict()
+    assert saved.keys() == restored.keys()
+    for name, value in saved.items():
+        assert th.equal(value, restored[name]), name
     obs = np.array([[0.3, 0.1]], dtype=np.float32)
     np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
     # the buffer was rebuilt from the dataset's source, with the same settings
     assert loaded.replay_buffer.offline_size == len(dataset)
     assert loaded.replay_buffer.offline_fraction == 0.3 and loaded.replay_buffer.reward_scale == 2.0
     assert loaded.cql_lagrange and loaded.cql_n_actions == 2
+    updates = loaded._n_updates
     loaded.learn(5)
+    assert loaded.num_timesteps == 5 and loaded._n_updates == updates + 5
+    assert loaded.log_alpha_prime.item() != model.log_alpha_prime.item()  # the restored optimizer goes on stepping
 
 
 def test_in_memory_dataset_is_not_saved(tmp_path, point_env, point_dataset):
@@ -102,5 +108,16 @@ def test_save_and_load_replay_buffer(tmp_path, point_env):
     model.save_replay_buffer(tmp_path / "buffer.pkl")
     # the online part (100 rows) is saved, the offline part (> 400 kB) is not
     assert os.path.getsize(tmp_path / "buffer.pkl") < 50_000
-    model.load_replay_buffer(tmp_path / "buffer.pkl")
-    assert model.replay_buffer.pos == 12 and model.replay_buffer.offline_size == len(dataset)
+    # loaded into a fresh model, whose own buffer is empty
+    fresh = CQL("MlpPolicy", point_env, buffer_size=100, replay_buffer_kwargs=dict(dataset=dataset), policy_kwargs=dict(net_arch=[8]))
+    assert fresh.replay_buffer.pos == 0
+    fresh.load_replay_buffer(tmp_path / "buffer.pkl")
+    buffer, saved = fresh.replay_buffer, model.replay_buffer
+    assert buffer is not saved and buffer.pos == 12 and buffer.offline_size == len(dataset)
+    for name in ("observations", "actions", "rewards", "dones", "mc_returns", "_episode_lengths"):
+        np.testing.assert_array_equal(getattr(buffer, name), getattr(saved, name), err_msg=name)
+    assert np.abs(buffer.observations[:12]).sum() > 0
+    np.testing.assert_array_equal(buffer._offline["observations"], saved._offline["observations"])
+    # the reloaded buffer serves mixed batches
+    batch = buffer.sample(64)
+    assert batch.is_offline.any() and not batch.is_offline.all()

@@ -132,14 +132,40 @@ def test_loss_terms_of_one_batch_agree_between_fp32_and_bf16(point_env, point_da
     for key, reference in terms["fp32"].items():
         scale = reference.abs().max().item() + 1e-3
         assert (terms["bf16"][key] - reference).abs().max().item() <= 0.02 * scale, key
+    # and the bf16 model did compute in bf16: its Q-values are off fp32's by far more than fp32 rounding
+    assert bf16.critic.use_bf16 and not fp32.critic.use_bf16
+    assert (terms["bf16"]["q"] - terms["fp32"]["q"]).abs().max().item() > 1e-4 * terms["fp32"]["q"].abs().max().item()
 
 
-def test_auto_precision_follows_the_hardware():
-    from sb3_road.common.precision import cpu_supports_bf16
+def _cpu_advertises_bf16() -> bool | None:
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            flags = set(cpuinfo.read().split())
+    except OSError:
+        return None
+    return bool({"amx_bf16", "avx512_bf16"} & flags)
 
-    assert resolve_precision("auto", th.device("cpu")) == cpu_supports_bf16()
+
+def test_auto_precision_picks_bf16_only_on_a_cpu_with_native_bf16(point_env, point_dataset):
+    native = _cpu_advertises_bf16()
+    if native is None:
+        pytest.skip("no /proc/cpuinfo to read the CPU's flags from")
+    # the model's critic, built with "auto", runs bf16 exactly where the CPU's flags say its matmuls are bf16
+    model = _model(CQL, point_env, point_dataset, precision="auto")
+    assert model.critic.use_bf16 is native and model.critic_target.use_bf16 is native
+    assert _model(CQL, point_env, point_dataset, precision="fp32").critic.use_bf16 is False
+    assert _model(CQL, point_env, point_dataset, precision="bf16").critic.use_bf16 is True
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_auto_precision_follows_what_torch_reports_of_the_cpu(monkeypatch, native):
+    # PyTorch's CPU feature report is the input of the decision: a CPU without AMX and AVX512-BF16 gets fp32
+    monkeypatch.setattr(th.cpu, "_is_amx_tile_supported", lambda: native)
+    monkeypatch.setattr(th.cpu, "_is_avx512_bf16_supported", lambda: native)
+    assert resolve_precision("auto", th.device("cpu")) is native
     assert resolve_precision("fp32", th.device("cpu")) is False
     assert resolve_precision("bf16", th.device("cpu")) is True
+    assert resolve_precision("auto", th.device("meta")) is False
 
 
 @needs_fused
@@ -168,7 +194,12 @@ def test_default_adam_is_fused_where_available_and_user_kwargs_win(point_env, po
     model = _model(CQL, point_env, point_dataset)
     assert model.critic.optimizer.defaults["fused"] is (True if fused_adam_available() else None)
     assert model.actor.optimizer.defaults["fused"] is (True if fused_adam_available() else None)
-    model.learn(8)  # the fused optimizer steps without error
+    before = [p.detach().clone() for p in model.critic.parameters()]
+    model.learn(8)
+    assert model._n_updates == 8
+    # the fused optimizer stepped every critic weight
+    for old, new in zip(before, model.critic.parameters(), strict=True):
+        assert not th.equal(old, new.detach())
     custom = CQL(
         "MlpPolicy",
         point_env,
