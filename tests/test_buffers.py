@@ -286,3 +286,58 @@ def test_accelerator_gather_path_serves_whole_transitions(fraction):
         # the dones at steps 9, 19 and 29; step 19 was a time limit: 2 in 30 online rows end the bootstrap
         rate = th.stack([buffer.sample(64).dones.mean() for _ in range(50)]).mean().item()
         assert abs(rate - 2 / 30) < 0.02
+
+
+def _episode(buffer, rewards, last="terminal"):
+    """Add one episode of the given rewards; its last step is a terminal, a time limit or (None) no end."""
+    for step, reward in enumerate(rewards):
+        end = step == len(rewards) - 1 and last is not None
+        info = {"TimeLimit.truncated": True} if end and last == "timeout" else {}
+        buffer.add(np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 2)), np.array([reward]), np.array([end]), [info])
+
+
+def test_online_returns_of_an_episode_that_wraps_around_the_ring(point_dataset):
+    buffer = MixedReplayBuffer(5, OBS, ACT, device="cpu", dataset=point_dataset, gamma=0.5)
+    _episode(buffer, [7.0, 7.0, 7.0])  # rows 0-2
+    _episode(buffer, [1.0, 2.0, 3.0, 4.0])  # rows 3, 4, then 0, 1 (over the first episode's start)
+    assert buffer.full and buffer.pos == 2
+    # G = 4; 3 + 2 = 5; 2 + 2.5 = 4.5; 1 + 2.25 = 3.25, in the rows the steps went to
+    np.testing.assert_allclose(buffer.mc_returns[[3, 4, 0, 1], 0], [3.25, 4.5, 5.0, 4.0])
+    assert buffer.mc_returns[2, 0] == pytest.approx(7.0)  # the first episode's last step, still held
+
+
+def test_online_returns_of_an_episode_longer_than_the_buffer(point_dataset):
+    buffer = MixedReplayBuffer(4, OBS, ACT, device="cpu", dataset=point_dataset, gamma=0.5)
+    _episode(buffer, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0])  # steps 0-5 go to rows 0, 1, 2, 3, 0, 1
+    # the last four steps are held (rows 2, 3, 0, 1); their returns-to-go need no evicted step: 7, 8, 8, 6
+    np.testing.assert_allclose(buffer.mc_returns[[2, 3, 0, 1], 0], [7.0, 8.0, 8.0, 6.0])
+    assert buffer._episode_lengths[0] == 0
+
+
+@pytest.mark.parametrize("bootstrap", [True, False])
+def test_online_timeout_bootstrap(point_dataset, bootstrap):
+    buffer = _buffer(point_dataset, gamma=0.5, timeout_bootstrap=bootstrap, failure_reward=None)
+    _episode(buffer, [1.0, 1.0, 2.0], last="timeout")
+    _episode(buffer, [1.0, 1.0, 2.0], last="terminal")
+    # a time limit: bootstrapped with its last reward forever (2 / (1 - 0.5) = 4) or cut; a terminal is always cut
+    expected = [2.5, 3.0, 4.0] if bootstrap else [2.0, 2.0, 2.0]
+    np.testing.assert_allclose(buffer.mc_returns[:3, 0], expected)
+    np.testing.assert_allclose(buffer.mc_returns[3:6, 0], [2.0, 2.0, 2.0])
+
+
+def test_online_sparse_failure_rule(point_dataset):
+    # the dataset's rewards are 0 and 1: a step of raw reward 0 is a failure, scaled to 10 * 0 - 5 = -5
+    assert np.isin(point_dataset.rewards, (0.0, 1.0)).all()
+    buffer = _buffer(point_dataset, gamma=0.9, reward_scale=10.0, reward_bias=-5.0)
+    assert buffer.failure_reward == -5.0
+    _episode(buffer, [0.0, 0.0], last="timeout")  # all failures: -5 / (1 - 0.9) at every step, whatever the length
+    _episode(buffer, [0.0, 1.0], last="terminal")  # a success at the end: the plain discounted sum of -5, 5
+    np.testing.assert_allclose(buffer.mc_returns[:2, 0], [-50.0, -50.0], rtol=1e-6)
+    np.testing.assert_allclose(buffer.mc_returns[2:4, 0], [-5.0 + 0.9 * 5.0, 5.0], rtol=1e-6)
+    # no rule where the rewards are not binary
+    dense = make_point_dataset()
+    dense.rewards[:] = dense.rewards + 0.5
+    off = _buffer(dense, gamma=0.9)
+    assert off.failure_reward is None
+    _episode(off, [0.5, 0.5], last="timeout")
+    np.testing.assert_allclose(off.mc_returns[:2, 0], [0.5 + 0.9 * 0.5, 0.5], rtol=1e-6)
