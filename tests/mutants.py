@@ -126,6 +126,21 @@ MUTANTS = [
         "th.float32,",
         ("tests/test_speed_paths.py",),
     ),
+    # seeding
+    Mutant(
+        "unseeded-offline-draw",
+        "sb3_road/common/buffers.py",
+        "offline_inds = np.random.randint(0, self.offline_size, size=n_offline) if",
+        "offline_inds = np.random.default_rng().integers(0, self.offline_size, size=n_offline) if",
+        ("tests/test_cql.py",),
+    ),
+    Mutant(
+        "spec-callback-ignores-the-model-seed",
+        "sb3_road/zoo.py",
+        'if not self._seed_given and getattr(self.model, "seed", None) is not None:',
+        "if False:",
+        ("tests/test_callbacks.py",),
+    ),
     # the online returns
     Mutant(
         "online-returns-ignore-the-ring",

@@ -314,3 +314,35 @@ def test_bad_strategy_and_state():
         ROADCallback(update_every_episodes=2).load_state_dict(state)
     with pytest.raises(ValueError, match="strategy"):
         MixingCallback(Uniform()).load_state_dict(state)
+
+
+def _uniform_choices(model_seed: int, callback_seed: int | None) -> list[float]:
+    """The fractions a Uniform spec callback put in play during a real learn() of a seeded model."""
+    from sb3_road.zoo import MixingSpecCallback
+    from tests.conftest import PointEnv, make_point_dataset
+
+    model = CQL(
+        "MlpPolicy",
+        PointEnv(max_steps=4),
+        replay_buffer_kwargs=dict(dataset=make_point_dataset(n_episodes=4)),
+        policy_kwargs=dict(net_arch=[8]),
+        batch_size=8,
+        cql_n_actions=2,
+        learning_starts=0,
+        train_freq=1,
+        gradient_steps=1,
+        seed=model_seed,
+        device="cpu",
+    )
+    callback = MixingSpecCallback("uniform", seed=callback_seed, update_every_episodes=1, reward="success")
+    model.learn(24, callback=callback)
+    assert len(callback.history) == 6  # one update per 4-step episode
+    return [m for _, m, _ in callback.history] + [callback.mixing_ratio]
+
+
+def test_mixing_spec_callback_takes_its_seed_from_the_model():
+    from_model = _uniform_choices(model_seed=7, callback_seed=None)
+    assert from_model == _uniform_choices(model_seed=7, callback_seed=7)
+    # a given seed wins over the model's, and another seed gives other choices (5 arms, 7 picks)
+    assert from_model != _uniform_choices(model_seed=7, callback_seed=8)
+    assert _uniform_choices(model_seed=8, callback_seed=None) == _uniform_choices(model_seed=7, callback_seed=8)

@@ -248,14 +248,57 @@ def test_calql_refuses_normalized_rewards(point_dataset):
 
 
 def test_a_new_learn_abandons_the_episode_in_progress(point_dataset):
-    # the goal is out of reach in 10 steps of 0.2: every episode of this env ends by its 12-step time limit
-    model = _model(CalQL, PointEnv(max_steps=12), point_dataset, batch_size=8, cql_n_actions=2)
+    # 4 steps of at most 0.2 per axis never reach the goal (within 0.2 of (1, 1)): each episode ends by its time limit
+    model = _model(CalQL, PointEnv(max_steps=4), point_dataset, batch_size=8, cql_n_actions=2)
     buffer = model.replay_buffer
-    model.learn(10)
-    assert buffer._episode_lengths[0] == 10 and np.isneginf(buffer.mc_returns[:10, 0]).all()
-    model.learn(12)  # reset_num_timesteps=True resets the env; the new episode ends at its 12th step
-    assert buffer.pos == 22 and buffer.timeouts[21, 0]
-    # the new episode, and only it, got its returns: the 10 abandoned steps are not taken as its beginning
-    assert np.isfinite(buffer.mc_returns[10:22, 0]).all()
-    assert np.isneginf(buffer.mc_returns[:10, 0]).all()
+    model.learn(3)
+    assert buffer._episode_lengths[0] == 3 and np.isneginf(buffer.mc_returns[:3, 0]).all()
+    model.learn(4)  # reset_num_timesteps=True resets the env; the new episode ends at its 4th step
+    assert buffer.pos == 7 and buffer.timeouts[6, 0]
+    # the new episode, and only it, got its returns: the 3 abandoned steps are not taken as its beginning
+    assert np.isfinite(buffer.mc_returns[3:7, 0]).all()
+    assert np.isneginf(buffer.mc_returns[:3, 0]).all()
     assert buffer._episode_lengths[0] == 0
+
+
+def _trained_weights(cls, seed, dataset):
+    model = cls(
+        "MlpPolicy",
+        PointEnv(max_steps=5),
+        replay_buffer_kwargs=dict(dataset=dataset),
+        policy_kwargs=TINY,
+        precision="fp32",
+        device="cpu",
+        batch_size=16,
+        cql_n_actions=2,
+        learning_starts=0,
+        train_freq=1,
+        gradient_steps=1,
+        cql_lagrange=True,
+        seed=seed,
+    )
+    model.pretrain(5)
+    model.learn(15)  # three online episodes, so online rows and their returns are in the batches
+    assert model._n_updates == 20
+    weights = {f"policy.{k}": v.clone() for k, v in model.policy.state_dict().items()}
+    weights["log_ent_coef"] = model.log_ent_coef.detach().clone()
+    weights["log_alpha_prime"] = model.log_alpha_prime.detach().clone()
+    return weights
+
+
+@pytest.mark.parametrize("cls", [CQL, CalQL])
+def test_same_seed_same_weights_after_offline_and_online_steps(cls, point_dataset):
+    threads = th.get_num_threads()
+    deterministic = th.are_deterministic_algorithms_enabled()
+    th.set_num_threads(1)
+    th.use_deterministic_algorithms(True)
+    try:
+        first, second = (_trained_weights(cls, 3, point_dataset) for _ in range(2))
+        other = _trained_weights(cls, 4, point_dataset)
+    finally:
+        th.set_num_threads(threads)
+        th.use_deterministic_algorithms(deterministic)
+    assert first.keys() == second.keys()
+    for name, value in first.items():
+        assert th.equal(value, second[name]), name
+    assert not all(th.equal(value, other[name]) for name, value in first.items())

@@ -374,3 +374,51 @@ def test_entropy_coefficient_loss_and_update():
     grad = -(log_prob + target_entropy).mean()
     lr = model.actor_lr_schedule(1.0)
     assert model.log_ent_coef.item() == pytest.approx(step.log_ent_coef_before - lr * grad / (abs(grad) + 1e-8), abs=1e-7)
+
+
+# ------------------------------------------------------------------------------ Cal-QL on online rows
+def test_calql_bounds_online_rows_by_their_returns_after_a_real_learn():
+    # reward bias 1 and the sparse-failure rule for raw reward 0: a failed step is worth 1, so every online episode
+    # of PointEnv (4 steps of at most 0.2 per axis: the goal, within 0.2 of (1, 1), is out of reach) has
+    # return-to-go 1 / (1 - 0.9) = 10 at each step
+    env = PointEnv(max_steps=4)
+    model = CalQL(
+        "MlpPolicy",
+        env,
+        replay_buffer_kwargs=dict(dataset=_dataset(), offline_fraction=0.5, failure_reward=0.0),
+        policy_kwargs=dict(net_arch=[8, 8]),
+        gamma=GAMMA,
+        batch_size=BATCH,
+        cql_n_actions=N_ACTIONS,
+        reward_bias=1.0,
+        learning_starts=0,
+        train_freq=1,
+        gradient_steps=1,
+        precision="fp32",
+        seed=0,
+        device="cpu",
+    )
+    buffer = model.replay_buffer
+    model.learn(20)
+    assert buffer.pos == 20 and buffer.failure_reward == 1.0
+    assert (buffer.rewards[:20, 0] == 0.0).all() and buffer.timeouts[3:20:4, 0].all()
+    np.testing.assert_allclose(buffer.mc_returns[:20, 0], 10.0, rtol=1e-6)
+    step = OneStep(model)
+    online = ~_as_numpy(step.batch.is_offline)[:, 0].astype(bool)
+    assert online.sum() == BATCH // 2
+    mc_returns = _as_numpy(step.batch.mc_returns)[:, 0]
+    np.testing.assert_allclose(mc_returns[online], 10.0, rtol=1e-6)
+    q = step.q_scored()
+    n = N_ACTIONS
+    log_pi = np.concatenate([step.draws[2][1], step.draws[3][1]], axis=1)
+
+    def difference(lower):
+        bounded = np.maximum(q[:, :, 1 + n :], lower[None, :, None])
+        sampled = np.concatenate([q[:, :, 1 : 1 + n] + 2 * math.log(2.0), bounded - log_pi[None]], axis=2)
+        return (_logsumexp(sampled, axis=2) - q[:, :, 0]).mean(axis=1)
+
+    assert _close(step.logged["train/cql_difference"], difference(mc_returns).mean())
+    assert _close(step.logged["train/calql_bound_rate"], (q[:, :, 1 + n :] < mc_returns[None, :, None]).mean())
+    # the online rows' bound matters here: without it (-inf, an unfinished episode) the term would differ
+    unbounded_online = np.where(online, -np.inf, mc_returns)
+    assert _differs(difference(unbounded_online).mean(), difference(mc_returns).mean())
