@@ -1,13 +1,19 @@
 import csv
+import glob
 import os
+import shutil
+import signal
+import subprocess
+import time
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
 import yaml
 from tests.conftest import POINT_ENV_ID, PointEnv, make_point_dataset
 
-from sb3_road import CalQL
+from sb3_road import CalQL, OfflineDataset
 from sb3_road.cli import main
 
 th.set_num_threads(1)
@@ -219,3 +225,91 @@ def test_demo(tmp_path, capsys):
     # a second demo reuses the dataset
     assert main([*argv[:2], str(tmp_path / "demo2"), *argv[3:]]) == 0
     assert "reused" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------------------- the real process
+def _console_script() -> list[str]:
+    path = shutil.which("sb3-road")
+    if path is None:
+        pytest.fail("the sb3-road console script is not on PATH: install the package (pip install -e .)")
+    return [path]
+
+
+def _process_env() -> dict[str, str]:
+    # the script imports this checkout's code, with one thread
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    path = os.pathsep.join([root, *filter(None, [os.environ.get("PYTHONPATH")])])
+    return {**os.environ, "PYTHONPATH": path, "OMP_NUM_THREADS": "1"}
+
+
+def _sb3_road(*argv: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [*_console_script(), *argv], env=_process_env(), capture_output=True, text=True, timeout=timeout
+    )
+
+
+def _pendulum_dataset(path: str) -> str:
+    env = gym.make("Pendulum-v1", max_episode_steps=50)
+    env.action_space.seed(0)
+    columns = {key: [] for key in ("obs", "act", "rew", "next", "term", "trunc")}
+    obs, _ = env.reset(seed=0)
+    for _ in range(100):
+        action = env.action_space.sample()
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        for key, value in zip(columns, (obs, action, reward, next_obs, terminated, truncated)):
+            columns[key].append(value)
+        obs = env.reset()[0] if terminated or truncated else next_obs
+    OfflineDataset.from_arrays(
+        observations=np.array(columns["obs"]),
+        actions=np.array(columns["act"], dtype=np.float32),
+        rewards=np.array(columns["rew"]),
+        terminals=np.array(columns["term"]),
+        timeouts=np.array(columns["trunc"]),
+        next_observations=np.array(columns["next"]),
+    ).to_npz(path)
+    return path
+
+
+def test_console_script_exit_codes(tmp_path):
+    # (each process imports torch: a few seconds each, so three calls cover the three ways to exit 2)
+    # argparse's own errors: exit 2 with its usage line
+    result = _sb3_road("train", "--online-steps", "many")
+    assert result.returncode == 2 and "invalid int value: 'many'" in result.stderr and "usage: sb3-road" in result.stderr
+    # no command: the help, exit 2
+    result = _sb3_road()
+    assert result.returncode == 2 and "COMMAND" in result.stdout
+    # the library's bad input: exit 2, one line, no traceback, nothing written
+    dataset = _pendulum_dataset(str(tmp_path / "pendulum.npz"))
+    out = tmp_path / "run"
+    result = _sb3_road("train", "--env", "Pendulumm-v1", "--dataset", dataset, "--out", str(out), "--no-progress")
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.strip().startswith("sb3-road train: error: Unknown environment 'Pendulumm-v1'")
+    assert len(result.stderr.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_console_script_ctrl_c_exits_130_and_leaves_nothing(tmp_path):
+    dataset = _pendulum_dataset(str(tmp_path / "pendulum.npz"))
+    out = tmp_path / "runs" / "interrupted"
+    argv = ["train", "--env", "Pendulum-v1", "--dataset", dataset, "--mixing", "fixed:0.5", "--out", str(out)]
+    argv += ["--offline-steps", "1000000", "--online-steps", "100", "--no-progress", *TINY]
+    process = subprocess.Popen(
+        [*_console_script(), *argv], env=_process_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        # pre-training has begun once the staging folder holds the resolved config
+        deadline = time.monotonic() + 90
+        while not glob.glob(str(tmp_path / "runs" / ".interrupted.tmp-*" / "config.yml")):
+            assert process.poll() is None, process.communicate()
+            assert time.monotonic() < deadline, "the run did not start within 90 s"
+            time.sleep(0.1)
+        time.sleep(0.5)
+        process.send_signal(signal.SIGINT)
+        _, stderr = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+    assert process.returncode == 130, stderr
+    assert "sb3-road train: interrupted; nothing was written to the output folder." in stderr
+    assert "Traceback" not in stderr
+    assert not out.exists() and os.listdir(tmp_path / "runs") == []
