@@ -5,6 +5,7 @@ then fail. Run from the repository root::
     OMP_NUM_THREADS=1 python tests/mutants.py            # every mutant, against the tests named with it
     OMP_NUM_THREADS=1 python tests/mutants.py --suite    # every mutant, against the whole default suite (slow)
     OMP_NUM_THREADS=1 python tests/mutants.py entropy    # the mutants whose name contains "entropy"
+    OMP_NUM_THREADS=1 python tests/mutants.py --tests=tests/test_learning.py   # every mutant, against other tests
 
 Each mutant is applied to a copy of ``sb3_road/`` and ``tests/`` in a temporary folder (the working tree is never
 changed), and pytest runs there. The script exits 1 if any mutant survives (its tests pass) or no longer applies
@@ -63,10 +64,24 @@ MUTANTS = [
     ),
     # more of the update
     Mutant(
+        "actor-loss-sign",
+        CQL,
+        "actor_loss = (ent_coef * log_prob - q_pi).mean()",
+        "actor_loss = (ent_coef * log_prob + q_pi).mean()",
+        ("tests/test_cql_update.py",),
+    ),
+    Mutant(
         "max-over-target-critics-in-max-backup",
         CQL,
         "target_q = self.critic_target.q_values(next_obs, next_actions).min(dim=0).values\n                    target_q, best",
         "target_q = self.critic_target.q_values(next_obs, next_actions).max(dim=0).values\n                    target_q, best",
+        ("tests/test_cql_update.py",),
+    ),
+    Mutant(
+        "td-target-without-rewards",
+        CQL,
+        "td_target = replay_data.rewards.squeeze(1) + ",
+        "td_target = 0.0 * replay_data.rewards.squeeze(1) + ",
         ("tests/test_cql_update.py",),
     ),
     Mutant(
@@ -152,7 +167,7 @@ MUTANTS = [
 ]
 
 
-def run(mutant: Mutant, whole_suite: bool) -> tuple[str, str]:
+def run(mutant: Mutant, targets: list[str]) -> tuple[str, str]:
     """:return: "killed", "SURVIVED" or "does not apply", and the first test that failed (pytest's line)."""
     with tempfile.TemporaryDirectory(prefix=f"mutant-{mutant.name}-") as folder:
         for part in ("sb3_road", "tests"):
@@ -166,7 +181,6 @@ def run(mutant: Mutant, whole_suite: bool) -> tuple[str, str]:
             return "does not apply", ""
         with open(path, "w") as handle:
             handle.write(source.replace(mutant.original, mutant.mutated))
-        targets = ["tests/"] if whole_suite else list(mutant.tests)
         command = [sys.executable, "-m", "pytest", "-q", "-x", "-rf", "-p", "no:cacheprovider", *targets]
         env = {**os.environ, "PYTHONPATH": folder, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
         result = subprocess.run(command, cwd=folder, env=env, capture_output=True, text=True)
@@ -178,12 +192,14 @@ def run(mutant: Mutant, whole_suite: bool) -> tuple[str, str]:
 
 def main(argv: list[str]) -> int:
     whole_suite = "--suite" in argv
+    chosen = [arg.split("=", 1)[1].split(",") for arg in argv if arg.startswith("--tests=")]
     names = [arg for arg in argv if not arg.startswith("--")]
     failed = False
     for mutant in MUTANTS:
         if names and not any(name in mutant.name for name in names):
             continue
-        outcome, failure = run(mutant, whole_suite)
+        targets = ["tests/"] if whole_suite else chosen[0] if chosen else list(mutant.tests)
+        outcome, failure = run(mutant, targets)
         failed |= outcome != "killed"
         print(f"{mutant.name:40s} {outcome:15s} {failure}", flush=True)
     return 1 if failed else 0
