@@ -1,4 +1,6 @@
+import importlib
 import os
+from types import ModuleType
 
 import gymnasium as gym
 import numpy as np
@@ -58,6 +60,19 @@ def make_point_dataset(n_episodes: int = 20, seed: int = 0, action_high: float =
         ref_min_score=0.0,
         ref_max_score=1.0,
     )
+
+
+def import_or_fail_in_ci(name: str) -> ModuleType:
+    """
+    Import a package that the ``tests`` extra declares. Where it is missing, the tests that need it are skipped on
+    a developer's machine, but in CI (``CI=true``) the import error stands: a broken install must fail, not skip.
+
+    :param name: the module
+    :return: the module
+    """
+    if os.environ.get("CI", "").lower() in ("true", "1"):
+        return importlib.import_module(name)
+    return pytest.importorskip(name, reason=f"{name} (declared by the `tests` extra) is not installed")
 
 
 #: PointEnv under a gymnasium id, for the config / CLI / rl-zoo3 paths that take env ids

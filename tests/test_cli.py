@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch as th
 import yaml
-from tests.conftest import POINT_ENV_ID, PointEnv, make_point_dataset
+from tests.conftest import POINT_ENV_ID, PointEnv, import_or_fail_in_ci, make_point_dataset
 
 from sb3_road import CalQL, OfflineDataset
 from sb3_road.cli import main
@@ -132,7 +132,7 @@ def test_resume_continues_the_run(tmp_path, npz_dataset, capsys):
 
 
 def test_plot_command(tmp_path, npz_dataset):
-    pytest.importorskip("matplotlib")
+    import_or_fail_in_ci("matplotlib")
     for seed in ("1", "2"):
         assert main(train_args(npz_dataset, tmp_path / "runs" / f"s{seed}", "--seed", seed)) == 0
     figure = tmp_path / "curves.png"

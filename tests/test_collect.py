@@ -8,8 +8,9 @@ import sb3_road.envs  # noqa: F401  (registers the ids)
 from sb3_road.cli import main
 from sb3_road.datasets.tasks import COLLECT_TASKS
 from sb3_road.datasets.writer import Episode, make_episode, write_minari_dataset
+from tests.conftest import import_or_fail_in_ci
 
-minari = pytest.importorskip("minari")
+minari = import_or_fail_in_ci("minari")  # the `tasks` extra
 
 
 @pytest.fixture(autouse=True)
@@ -57,9 +58,12 @@ FAST_TASKS = [
 
 
 @pytest.mark.parametrize("task,steps", FAST_TASKS)
-def test_collect_loads_back(task, steps, data_dir, capsys):
+def test_collect_loads_back(task, steps, request, capsys):
     spec = COLLECT_TASKS[task]
-    assert main(["collect", task, "--steps", str(steps), "--seed", "1", "--data-dir", data_dir, "--no-progress"]) == 0
+    # only the Adroit tasks read the hand_dapg folder: the others run (and must pass) without it
+    data_dir = request.getfixturevalue("data_dir") if spec.needs_data else None
+    argv = ["collect", task, "--steps", str(steps), "--seed", "1", "--no-progress"]
+    assert main([*argv, "--data-dir", data_dir] if data_dir else argv) == 0
     assert spec.default_dataset_id in capsys.readouterr().out
     dataset = minari.load_dataset(spec.default_dataset_id)
     built = spec.build(steps, 1, data_dir, None)  # deterministic for a seed: the same data again
@@ -126,7 +130,7 @@ def test_collect_seed_changes_data():
 
 
 def test_collect_loads_through_offline_dataset(data_dir):
-    datasets = pytest.importorskip("sb3_road.common.datasets")
+    from sb3_road.common import datasets
     assert main(["collect", "door-cloned", "--steps", "400", "--data-dir", data_dir, "--no-progress"]) == 0
     ds = datasets.OfflineDataset.from_minari("sb3_road/door-cloned-v0")
     assert ds.observations.shape[1] == gym.make("sb3_road/door-binary-v0").observation_space.shape[0]
@@ -154,7 +158,7 @@ def _rollout_raw(env, steps, seed):
 @pytest.mark.parametrize("kind", ["antmaze", "kitchen"])
 def test_d4rl_like_dict_datasets_through_offline_dataset(kind):
     """Datasets with the structure of Minari's D4RL antmaze / kitchen ones (Dict and nested Dict observations)."""
-    datasets = pytest.importorskip("sb3_road.common.datasets")
+    from sb3_road.common import datasets
     if kind == "antmaze":
         from sb3_road.envs.maze import make_maze_env
 

@@ -6,8 +6,9 @@ import pytest
 import yaml
 
 from sb3_road import plots
+from tests.conftest import import_or_fail_in_ci
 
-pytest.importorskip("matplotlib")  # the `plots` extra
+import_or_fail_in_ci("matplotlib")  # the `plots` extra
 
 
 def write_run(root, name, env="Task-v0", algo="calql", mixing="road", seed=0, evals=(), history=(), label=None):
@@ -89,7 +90,7 @@ def test_sensitivity(tmp_path):
 
 
 def test_aggregate(tmp_path):
-    pytest.importorskip("rliable")
+    import_or_fail_in_ci("rliable")
     rng = np.random.default_rng(0)
     finals = {}
     for task in ("A-v0", "B-v0"):

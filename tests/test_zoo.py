@@ -4,12 +4,12 @@ import os
 import numpy as np
 import pytest
 import torch as th
-from tests.conftest import POINT_ENV_ID, PointEnv
+from tests.conftest import POINT_ENV_ID, PointEnv, import_or_fail_in_ci
 
 from sb3_road import CQL, CalQL, MixedReplayBuffer
 from sb3_road.mixing import UCB
 
-rl_zoo3 = pytest.importorskip("rl_zoo3")
+rl_zoo3 = import_or_fail_in_ci("rl_zoo3")
 
 from sb3_road import zoo  # noqa: E402
 
