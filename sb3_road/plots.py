@@ -5,7 +5,8 @@ A run folder, as ``sb3-road train`` writes it, holds:
 
 - ``config.yml``: the fully resolved configuration (``env``, ``algo``, ``mixing``, ``seed``, ...);
 - ``progress.csv``: SB3's CSV logger (``time/total_timesteps``, ``eval/normalized_score``, ``road/mixing_ratio``, ...);
-- ``mixing_history.csv``: one row per choice of the mixing strategy, ``step,m,reward``;
+- ``mixing_history.csv``: one row per update of the mixing strategy, ``step,m,reward``: the step at which the
+  interval ended, the ``m`` in play during it, and its reward;
 - ``model.zip`` and TensorBoard logs (not read here).
 
 Each figure also writes a CSV of the numbers behind it, next to the image (``FIG.csv`` for ``FIG.png``).
@@ -246,8 +247,14 @@ def plot_curves(runs: list[Run], out: str) -> str:
 # ---------------------------------------------------------------------------------------------- mixing
 def mixing_statistics(runs: list[Run]) -> list[list[Any]]:
     """
-    The mixing ratio over training steps, averaged over seeds. Between two choices a run's ratio is the last one
-    chosen; the grid is the union of the steps at which the seeds chose, from the latest first choice on.
+    The mixing ratio over training steps, averaged over seeds.
+
+    A ``mixing_history.csv`` row ``(step, m, reward)`` says that ``m`` was in play during the interval that ended at
+    ``step``, which began at the previous row's step (the first interval at step 0, where fine-tuning starts). A
+    row of the result at ``step`` holds the mean over seeds of the ``m`` in play just before ``step`` (during the
+    interval of the grid that ends there); the row at step 0 holds the first interval's ``m``. The grid is 0 and the
+    union of the steps at which the seeds' intervals ended, up to the earliest last step over the seeds (beyond it,
+    a seed has no recorded ratio).
 
     :param runs: the runs
     :return: rows ``task, method, step, mean_m, std_m, n_seeds``
@@ -258,24 +265,38 @@ def mixing_statistics(runs: list[Run]) -> list[list[Any]]:
             histories = [run.mixing_history[:2] for run in group if len(run.mixing_history[0])]
             if not histories:
                 continue
-            start = max(steps[0] for steps, _ in histories)
-            grid = np.unique(np.concatenate([steps for steps, _ in histories]))
-            grid = grid[grid >= start]
-            values = []
-            for steps, ratios in histories:
-                order = np.argsort(steps, kind="stable")
-                steps, ratios = steps[order], ratios[order]
-                index = np.searchsorted(steps, grid, side="right") - 1
-                values.append(ratios[index])
-            stacked = np.stack(values)
+            orders = [np.argsort(steps, kind="stable") for steps, _ in histories]
+            histories = [(steps[order], ratios[order]) for (steps, ratios), order in zip(histories, orders, strict=True)]
+            end = min(steps[-1] for steps, _ in histories)
+            grid = np.unique(np.concatenate([[0], *[steps for steps, _ in histories]]))
+            grid = grid[grid <= end]
+            # the m in play just before each grid step: that of the first interval ending at or after it
+            stacked = np.stack([ratios[np.searchsorted(steps, grid, side="left")] for steps, ratios in histories])
             for step, mean, std in zip(grid, stacked.mean(axis=0), stacked.std(axis=0), strict=True):
                 rows.append([task, method, int(step), float(mean), float(std), len(histories)])
     return rows
 
 
+def mixing_path(steps: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """
+    The vertices of the step line that draws ``values[i]`` over the interval from ``steps[i - 1]`` to ``steps[i]``,
+    for the rows of :func:`mixing_statistics` (whose ``values[0]``, at step 0, is the first interval's value).
+
+    :param steps: the grid, increasing
+    :param values: one value per grid step
+    :return: x and y of the line's vertices
+    """
+    if len(steps) < 2:
+        return np.asarray(steps), np.asarray(values)
+    x = np.empty(2 * (len(steps) - 1))
+    x[0::2], x[1::2] = steps[:-1], steps[1:]
+    return x, np.repeat(values[1:], 2)
+
+
 def plot_mixing(runs: list[Run], out: str) -> str:
     """
-    The mixing-ratio pattern over training steps (the paper's Figure 5).
+    The mixing-ratio pattern over training steps (the paper's Figure 5): each ``m`` drawn over the interval in
+    which it was in play, the band one standard deviation over seeds.
 
     :param runs: the runs
     :param out: the image path
@@ -289,8 +310,10 @@ def plot_mixing(runs: list[Run], out: str) -> str:
     for axis, task in zip(axes, tasks, strict=True):
         for method in sorted({row[1] for row in rows if row[0] == task}):
             data = np.array([row[2:5] for row in rows if row[0] == task and row[1] == method], dtype=np.float64)
-            axis.step(data[:, 0], data[:, 1], where="post", label=method)
-            axis.fill_between(data[:, 0], data[:, 1] - data[:, 2], data[:, 1] + data[:, 2], step="post", alpha=0.2)
+            x, mean = mixing_path(data[:, 0], data[:, 1])
+            _, std = mixing_path(data[:, 0], data[:, 2])
+            axis.plot(x, mean, label=method)
+            axis.fill_between(x, mean - std, mean + std, alpha=0.2)
         axis.set_title(task)
         axis.set_xlabel("environment steps")
         axis.set_ylabel("mixing ratio m")

@@ -7,7 +7,8 @@ The run folder (see ``docs/cli.md``)::
 
     config.yml            the fully resolved configuration (env, algo, dataset, mixing, seed, hyper-parameters)
     progress.csv          SB3's CSV logger: time/total_timesteps, eval/normalized_score, road/mixing_ratio, train/...
-    mixing_history.csv    step,m,reward: one row per choice of the mixing strategy
+    mixing_history.csv    step,m,reward: one row per update of the mixing strategy (the step at which the interval
+                          ended, the m in play during it, its reward)
     mixing_state.json     the strategy's whole state (for --resume)
     model.zip             the final model; checkpoints/ holds the intermediate ones (checkpoint_every)
     events.out.tfevents.* TensorBoard logs
@@ -43,7 +44,8 @@ class RunResult:
     :param out: the run folder
     :param config: the resolved configuration
     :param evaluations: ``(env step, normalized score or NaN, mean return)`` of each evaluation
-    :param mixing_history: ``(step, m, reward)`` of each choice of the mixing strategy
+    :param mixing_history: ``(step, m, reward)`` of each update of the mixing strategy: the step at which the
+        interval ended, the m in play during it, its reward
     :param wall_time: seconds
     """
 

@@ -73,9 +73,34 @@ def test_mixing(tmp_path):
     out = str(tmp_path / "m.png")
     rows = read_csv(plots.plot([str(tmp_path / "*")], out, kind="mixing"))
     assert os.path.getsize(out) > 1000
-    assert [int(r["step"]) for r in rows] == [10, 20, 30]
-    assert [float(r["mean_m"]) for r in rows] == pytest.approx([0.2, 0.1, 0.3])
+    # a0 played 0.1 on (0, 10] and 0.5 on (10, 30]; a1 0.3 on (0, 10] and 0.1 on (10, 20]: the grid ends at 20
+    assert [int(r["step"]) for r in rows] == [0, 10, 20]
+    assert [float(r["mean_m"]) for r in rows] == pytest.approx([0.2, 0.2, 0.3])
+    assert [float(r["std_m"]) for r in rows] == pytest.approx([0.1, 0.1, 0.2])
     assert {r["method"] for r in rows} == {"road"}
+
+
+def test_mixing_figure_draws_each_m_over_the_interval_it_was_in_play(tmp_path, monkeypatch):
+    import matplotlib.pyplot as plt
+
+    # the history of a real MixingCallback: (step at which the interval ended, m in play during it, its reward)
+    write_run(tmp_path, "a0", evals=[(0, 0.0)], history=[(100, 0.1, 0.0), (250, 0.4, 1.0), (300, 0.2, 0.5)])
+    figures = []
+    close = plt.close
+
+    def keep_and_close(figure=None):
+        figures.append(figure)
+        close(figure)
+
+    monkeypatch.setattr(plt, "close", keep_and_close)
+    plots.plot([str(tmp_path / "a0")], str(tmp_path / "m.png"), kind="mixing")
+    (line,) = figures[0].axes[0].get_lines()
+    x, y = line.get_xdata(), line.get_ydata()
+    np.testing.assert_array_equal(x, [0, 100, 100, 250, 250, 300])
+    np.testing.assert_allclose(y, [0.1, 0.1, 0.4, 0.4, 0.2, 0.2])
+    # every m over its own interval: the horizontal segment from 0 to 100 is at 0.1, 100 to 250 at 0.4, ...
+    segments = {(x[i], x[i + 1]): (y[i], y[i + 1]) for i in range(len(x) - 1) if x[i] < x[i + 1]}
+    assert segments == {(0, 100): (0.1, 0.1), (100, 250): (0.4, 0.4), (250, 300): (0.2, 0.2)}
 
 
 def test_sensitivity(tmp_path):
