@@ -156,6 +156,22 @@ MUTANTS = [
         "if False:",
         ("tests/test_callbacks.py",),
     ),
+    # the console script
+    Mutant(
+        "ctrl-c-exits-1",
+        "sb3_road/cli.py",
+        "        return 130\n",
+        "        return 1\n",
+        ("tests/test_cli.py::test_console_script_ctrl_c_exits_130_and_leaves_nothing",),
+    ),
+    # the mixing figure
+    Mutant(
+        "mixing-figure-one-interval-late",
+        "sb3_road/plots.py",
+        'ratios[np.searchsorted(steps, grid, side="left")]',
+        'ratios[np.maximum(np.searchsorted(steps, grid, side="right") - 1, 0)]',
+        ("tests/test_plots.py",),
+    ),
     # the online returns
     Mutant(
         "online-returns-ignore-the-ring",

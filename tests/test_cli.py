@@ -243,9 +243,7 @@ def _process_env() -> dict[str, str]:
 
 
 def _sb3_road(*argv: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [*_console_script(), *argv], env=_process_env(), capture_output=True, text=True, timeout=timeout
-    )
+    return subprocess.run([*_console_script(), *argv], env=_process_env(), capture_output=True, text=True, timeout=timeout)
 
 
 def _pendulum_dataset(path: str) -> str:

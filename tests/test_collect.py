@@ -131,6 +131,7 @@ def test_collect_seed_changes_data():
 
 def test_collect_loads_through_offline_dataset(data_dir):
     from sb3_road.common import datasets
+
     assert main(["collect", "door-cloned", "--steps", "400", "--data-dir", data_dir, "--no-progress"]) == 0
     ds = datasets.OfflineDataset.from_minari("sb3_road/door-cloned-v0")
     assert ds.observations.shape[1] == gym.make("sb3_road/door-binary-v0").observation_space.shape[0]
@@ -159,6 +160,7 @@ def _rollout_raw(env, steps, seed):
 def test_d4rl_like_dict_datasets_through_offline_dataset(kind):
     """Datasets with the structure of Minari's D4RL antmaze / kitchen ones (Dict and nested Dict observations)."""
     from sb3_road.common import datasets
+
     if kind == "antmaze":
         from sb3_road.envs.maze import make_maze_env
 

@@ -249,9 +249,9 @@ def test_max_target_backup_takes_the_best_of_the_sampled_next_actions():
     expected = step.td_target()
     assert _close(step.logged["train/td_target"], expected.mean())
     assert _close(step.logged["train/td_loss"], step.td_loss(expected))
-    first_action_only = step.rewards + (1 - step.dones) * GAMMA * _q(step.target_before, step.next_obs, step.draws[1][0]).min(
-        axis=0
-    )[:, 0]
+    first_action_only = (
+        step.rewards + (1 - step.dones) * GAMMA * _q(step.target_before, step.next_obs, step.draws[1][0]).min(axis=0)[:, 0]
+    )
     assert _differs(first_action_only.mean(), expected.mean())
 
 

@@ -109,7 +109,9 @@ def test_save_and_load_replay_buffer(tmp_path, point_env):
     # the online part (100 rows) is saved, the offline part (> 400 kB) is not
     assert os.path.getsize(tmp_path / "buffer.pkl") < 50_000
     # loaded into a fresh model, whose own buffer is empty
-    fresh = CQL("MlpPolicy", point_env, buffer_size=100, replay_buffer_kwargs=dict(dataset=dataset), policy_kwargs=dict(net_arch=[8]))
+    fresh = CQL(
+        "MlpPolicy", point_env, buffer_size=100, replay_buffer_kwargs=dict(dataset=dataset), policy_kwargs=dict(net_arch=[8])
+    )
     assert fresh.replay_buffer.pos == 0
     fresh.load_replay_buffer(tmp_path / "buffer.pkl")
     buffer, saved = fresh.replay_buffer, model.replay_buffer
