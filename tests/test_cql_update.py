@@ -72,7 +72,9 @@ def _q(params: dict[str, np.ndarray], obs: np.ndarray, actions: np.ndarray) -> n
     return np.stack(out)
 
 
-def _tanh_gaussian_log_prob(params: dict[str, np.ndarray], obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+def _tanh_gaussian_log_prob(
+    params: dict[str, np.ndarray], obs: np.ndarray, actions: np.ndarray, log_std_offset: float
+) -> np.ndarray:
     """log pi(a|s) of the squashed Gaussian, from the actor's weights: obs (B, S), actions (B, A) -> (B,)."""
     hidden = obs
     index = 0
@@ -80,7 +82,7 @@ def _tanh_gaussian_log_prob(params: dict[str, np.ndarray], obs: np.ndarray, acti
         hidden = np.maximum(hidden @ params[f"latent_pi.{index}.weight"].T + params[f"latent_pi.{index}.bias"], 0.0)
         index += 2  # Linear, ReLU
     mean = hidden @ params["mu.weight"].T + params["mu.bias"]
-    log_std = np.clip(hidden @ params["log_std.weight"].T + params["log_std.bias"], -20.0, 2.0)
+    log_std = np.clip(hidden @ params["log_std.weight"].T + params["log_std.bias"] + log_std_offset, -20.0, 2.0)
     pre_tanh = np.arctanh(actions)
     gaussian = -0.5 * ((pre_tanh - mean) / np.exp(log_std)) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
     return (gaussian - np.log(1.0 - actions**2)).sum(axis=1)
@@ -186,7 +188,7 @@ class OneStep:
 
     def actor_loss(self, ent_coef: float) -> float:
         actions_pi, _ = self.draws[0]
-        log_prob = _tanh_gaussian_log_prob(self.actor_before, self.obs, actions_pi)
+        log_prob = _tanh_gaussian_log_prob(self.actor_before, self.obs, actions_pi, self.model.actor.log_std_offset)
         # the actor's loss is taken after the critic's step, with the updated critics
         q_pi = _q(self.critic_after, self.obs, actions_pi[:, None]).min(axis=0)[:, 0]
         return float((ent_coef * log_prob - q_pi).mean())
@@ -365,7 +367,7 @@ def test_actor_loss_with_a_fixed_entropy_coefficient():
 def test_entropy_coefficient_loss_and_update():
     model = _model()
     step = OneStep(model)
-    log_prob = _tanh_gaussian_log_prob(step.actor_before, step.obs, step.draws[0][0])
+    log_prob = _tanh_gaussian_log_prob(step.actor_before, step.obs, step.draws[0][0], step.model.actor.log_std_offset)
     target_entropy = model.target_entropy
     assert target_entropy == -2.0  # -dim(A)
     expected = -(step.log_ent_coef_before * (log_prob + target_entropy)).mean()

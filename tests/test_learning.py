@@ -74,7 +74,7 @@ def test_calql_learns_offline_and_fine_tuning_keeps_it():
             "MlpPolicy",
             PointEnv(),
             replay_buffer_kwargs=dict(dataset=dataset, offline_fraction=0.5),
-            policy_kwargs=dict(net_arch=[32, 32]),
+            policy_kwargs=dict(net_arch=[32, 32], log_std_offset=0.0, log_std_bounds=(-20.0, 2.0), orthogonal_init=False),
             buffer_size=10_000,
             batch_size=64,
             gamma=0.9,

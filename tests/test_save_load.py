@@ -39,6 +39,8 @@ def test_save_load_round_trip_with_lagrange(tmp_path, point_env, cls):
         batch_size=16,
         cql_n_actions=2,
         reward_scale=2.0,
+        train_freq=1,
+        gradient_steps=1,
         seed=0,
     )
     model.pretrain(5)

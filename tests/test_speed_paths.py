@@ -191,7 +191,7 @@ def test_critics_on_two_threads_compute_the_same(point_env, point_dataset, bf16)
 def test_default_adam_is_fused_where_available_and_user_kwargs_win(point_env, point_dataset):
     from sb3_road.cql.policies import fused_adam_available
 
-    model = _model(CQL, point_env, point_dataset)
+    model = _model(CQL, point_env, point_dataset, train_freq=1, gradient_steps=1)
     assert model.critic.optimizer.defaults["fused"] is (True if fused_adam_available() else None)
     assert model.actor.optimizer.defaults["fused"] is (True if fused_adam_available() else None)
     before = [p.detach().clone() for p in model.critic.parameters()]
