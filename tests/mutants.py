@@ -8,8 +8,8 @@ then fail. Run from the repository root::
     OMP_NUM_THREADS=1 python tests/mutants.py --tests=tests/test_learning.py   # every mutant, against other tests
 
 Each mutant is applied to a copy of ``sb3_road/`` and ``tests/`` in a temporary folder (the working tree is never
-changed), and pytest runs there. The script exits 1 if any mutant survives (its tests pass) or no longer applies
-(its source line changed: update the mutant).
+changed), and pytest runs there; the line printed for a killed mutant lists the tests that failed. The script exits
+1 if any mutant survives (its tests pass) or no longer applies (its source line changed: update the mutant).
 """
 
 import os
@@ -197,13 +197,16 @@ def run(mutant: Mutant, targets: list[str]) -> tuple[str, str]:
             return "does not apply", ""
         with open(path, "w") as handle:
             handle.write(source.replace(mutant.original, mutant.mutated))
-        command = [sys.executable, "-m", "pytest", "-q", "-x", "-rf", "-p", "no:cacheprovider", *targets]
+        command = [sys.executable, "-m", "pytest", "-q", "-rf", "-p", "no:cacheprovider", *targets]
         env = {**os.environ, "PYTHONPATH": folder, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
         result = subprocess.run(command, cwd=folder, env=env, capture_output=True, text=True)
         if result.returncode == 0:
             return "SURVIVED", ""
-        failures = [line for line in result.stdout.splitlines() if line.startswith(("FAILED", "ERROR"))]
-        return "killed", failures[0] if failures else result.stdout[-300:]
+        failures = [line.split()[1] for line in result.stdout.splitlines() if line.startswith(("FAILED", "ERROR"))]
+        if not failures:
+            return "killed", result.stdout[-300:]
+        names = [failure.split("::", 1)[-1] for failure in failures]
+        return "killed", f"{len(failures)} failed: {', '.join(names[:4])}{', ...' if len(names) > 4 else ''}"
 
 
 def main(argv: list[str]) -> int:
