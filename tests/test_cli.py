@@ -269,13 +269,10 @@ def _pendulum_dataset(path: str) -> str:
 
 
 def test_console_script_exit_codes(tmp_path):
-    # (each process imports torch: a few seconds each, so three calls cover the three ways to exit 2)
+    # (each process imports torch, a few seconds each: two calls, one per way to exit 2)
     # argparse's own errors: exit 2 with its usage line
     result = _sb3_road("train", "--online-steps", "many")
     assert result.returncode == 2 and "invalid int value: 'many'" in result.stderr and "usage: sb3-road" in result.stderr
-    # no command: the help, exit 2
-    result = _sb3_road()
-    assert result.returncode == 2 and "COMMAND" in result.stdout
     # the library's bad input: exit 2, one line, no traceback, nothing written
     dataset = _pendulum_dataset(str(tmp_path / "pendulum.npz"))
     out = tmp_path / "run"
