@@ -174,6 +174,13 @@ MUTANTS = [
     ),
     # the online returns
     Mutant(
+        "online-returns-never-written",
+        "sb3_road/common/buffers.py",
+        "self.mc_returns[indices, env_idx] = discounted_returns_to_go(",
+        "_ = discounted_returns_to_go(",
+        ("tests/test_cql_update.py::test_calql_bounds_online_rows_by_their_returns_in_a_real_learn",),
+    ),
+    Mutant(
         "online-returns-ignore-the-ring",
         "sb3_road/common/buffers.py",
         "indices = (last_pos - length + 1 + np.arange(length)) % self.buffer_size",

@@ -379,7 +379,7 @@ def test_entropy_coefficient_loss_and_update():
 
 
 # ------------------------------------------------------------------------------ Cal-QL on online rows
-def test_calql_bounds_online_rows_by_their_returns_after_a_real_learn():
+def test_calql_bounds_online_rows_by_their_returns_in_a_real_learn():
     # reward bias 1 and the sparse-failure rule for raw reward 0: a failed step is worth 1, so every online episode
     # of PointEnv (4 steps of at most 0.2 per axis: the goal, within 0.2 of (1, 1), is out of reach) has
     # return-to-go 1 / (1 - 0.9) = 10 at each step
@@ -401,7 +401,28 @@ def test_calql_bounds_online_rows_by_their_returns_after_a_real_learn():
         device="cpu",
     )
     buffer = model.replay_buffer
-    model.learn(20)
+    # during learn(): what the bound of each gradient step got and gave (the real method, its result unchanged)
+    seen = []
+    bound = model._bound_policy_q_values
+
+    def recording_bound(q_policy, mc_returns):
+        bounded, rate = bound(q_policy, mc_returns)
+        seen.append((_as_numpy(mc_returns)[:, 0], _as_numpy(bounded)))
+        return bounded, rate
+
+    model._bound_policy_q_values = recording_bound
+    try:
+        model.learn(20)
+    finally:
+        del model._bound_policy_q_values
+    assert len(seen) == 20
+    # the online rows (after the offline half) of the steps after the first episode's end carry its returns, 10,
+    # and the bound raised their policy Q-values to at least 10; rows of the episode in progress carry -inf
+    online_returns = np.concatenate([returns[BATCH // 2 :] for returns, _ in seen])
+    assert np.isin(online_returns, (10.0, -np.inf)).all() and (online_returns == 10.0).sum() > 50
+    for returns, bounded in seen:
+        finished = returns == 10.0
+        assert (bounded[:, finished] >= 10.0 - 1e-5).all()
     assert buffer.pos == 20 and buffer.failure_reward == 1.0
     assert (buffer.rewards[:20, 0] == 0.0).all() and buffer.timeouts[3:20:4, 0].all()
     np.testing.assert_allclose(buffer.mc_returns[:20, 0], 10.0, rtol=1e-6)
