@@ -1,8 +1,8 @@
 """
 Learning in the default suite (and so in CI): offline Cal-QL on a tiny PointEnv dataset reaches the goal, and online
 fine-tuning with a mixed buffer keeps it. Every hyper-parameter is set here, so that changes of the library's
-defaults do not move this test. It took 16 s on one thread of the project's shared 2-core machine (2026-12-15, with
-other jobs running). The longer learning runs carry the ``expensive`` marker.
+defaults do not move this test. It took 16-24 s on one thread of the project's shared 2-core machine (2026-12-15,
+load average about 7 from other jobs). The longer learning runs carry the ``expensive`` marker.
 
 It fails on gross breaks of the update (tests/mutants.py, run with ``--tests=tests/test_learning.py``: the sign of
 ``1 - done``, the actor loss's sign or its entropy term, a critic that ignores the conservative term); the subtle
