@@ -215,7 +215,7 @@ def test_the_batch_covers_both_cases_of_each_term():
     np.testing.assert_array_equal(step.critic_calls[0][1][:, 1 + 2 * N_ACTIONS :], step.draws[3][0])
     uniform = step.critic_calls[0][1][:, 1 : 1 + N_ACTIONS]
     assert uniform.min() >= -1.0 and uniform.max() <= 1.0 and uniform.std() > 0.3
-    # the data actions are the dataset's (the first columns of the batch)
+    # train/q_data is the critics' value of the data actions (column 0 of the scored actions)
     assert step.logged["train/q_data"] == pytest.approx(step.q_scored()[:, :, 0].mean(), rel=1e-5, abs=1e-6)
 
 
