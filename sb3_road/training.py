@@ -8,7 +8,8 @@ The run folder (see ``docs/cli.md`` and ``docs/reliability.md``)::
     RUNNING               present while the run is not finished (pid, host, start time)
     config.yml            the fully resolved configuration (env, algo, dataset, mixing, seed, hyper-parameters)
     progress.csv          SB3's CSV logger: time/total_timesteps, eval/normalized_score, road/mixing_ratio, train/...
-    mixing_history.csv    step,m,reward: one row per choice of the mixing strategy
+    mixing_history.csv    step,m,reward: one row per update of the mixing strategy (the step at which the interval
+                          ended, the m in play during it, its reward)
     checkpoints/ckpt-*/   the last complete checkpoint (sb3_road.common.checkpoints), for --resume
     mixing_state.json     the strategy's whole state at the end
     balanced_replay.pt    with --mixing balanced-replay: the density-ratio network and its optimizer at the end
@@ -89,7 +90,8 @@ class RunResult:
     :param out: the run folder
     :param config: the resolved configuration
     :param evaluations: ``(env step, normalized score or NaN, mean return)`` of each evaluation
-    :param mixing_history: ``(step, m, reward)`` of each choice of the mixing strategy
+    :param mixing_history: ``(step, m, reward)`` of each update of the mixing strategy: the step at which the
+        interval ended, the m in play during it, its reward
     :param wall_time: seconds
     """
 

@@ -109,11 +109,18 @@ def test_calql_bound_touches_only_the_policy_action_terms(point_env, point_datas
     q_policy = expected_q[:, :, 4:]
     raised = (q_policy < lower[None, :, None]).mean()
     assert bound_rate.item() == pytest.approx(raised)
-    # random actions are never bounded: lowering only their Q-values changes the Cal-QL penalty
+    # random actions are never bounded: with Q-values of the random actions far below the bound, the penalty of
+    # every row still has their own (unraised) terms, and equals the hand computation that leaves them as they are
     shifted = q.clone()
     shifted[:, :, 1:4] -= 100.0
-    changed, _, _ = calql._conservative_penalty(shifted, *args[1:], th.as_tensor(lower[:, None]))
-    assert not th.allclose(changed, difference)
+    changed, _, _ = calql._conservative_penalty(shifted, *args[1:], th.as_tensor(np.full((4, 1), 50.0, dtype=np.float32)))
+    q_shifted = shifted.detach().numpy()
+    unbounded_random = _manual_penalty(q_shifted, log_pi_current, log_pi_next, 3, 2, 1.0, True, lower_bound=np.full(4, 50.0))
+    all_bounded = q_shifted.copy()
+    all_bounded[:, :, 1:4] = np.maximum(all_bounded[:, :, 1:4], 50.0)
+    bounded_random = _manual_penalty(all_bounded, log_pi_current, log_pi_next, 3, 2, 1.0, True, lower_bound=np.full(4, 50.0))
+    np.testing.assert_allclose(changed.detach().numpy(), unbounded_random, rtol=1e-5)
+    assert np.abs(bounded_random - unbounded_random).min() > 0.5  # bounding them would show
 
 
 @pytest.mark.parametrize("gap,direction", [(-100.0, 1), (1e6, -1)])
@@ -181,6 +188,8 @@ def test_bf16_precision_keeps_fp32_outputs_close(point_env, point_dataset):
     fast = model.critic.q_values(th.as_tensor(obs), th.as_tensor(actions))
     assert fast.dtype == th.float32
     assert (fast - reference).abs().max() < 0.05 * reference.abs().max() + 1e-2
+    # bf16 did run: the hidden layers' rounding shows, far above fp32's
+    assert (fast - reference).abs().max() > 1e-4 * reference.abs().max()
     with pytest.raises(ValueError, match="precision must be"):
         CQL("MlpPolicy", point_env, replay_buffer_kwargs=dict(dataset=point_dataset), precision="fp16")
 
@@ -242,8 +251,57 @@ def test_calql_refuses_normalized_rewards(point_dataset):
 
 
 def test_a_new_learn_abandons_the_episode_in_progress(point_dataset):
-    model = _model(CalQL, PointEnv(max_steps=50), point_dataset, batch_size=8, cql_n_actions=2)
-    model.learn(10)
-    assert model.replay_buffer._episode_lengths[0] == 10
-    model.learn(5)  # reset_num_timesteps=True resets the env: the 10 steps never get returns
-    assert np.isneginf(model.replay_buffer.mc_returns[:15, 0]).all()
+    # 4 steps of at most 0.2 per axis never reach the goal (within 0.2 of (1, 1)): each episode ends by its time limit
+    model = _model(CalQL, PointEnv(max_steps=4), point_dataset, batch_size=8, cql_n_actions=2)
+    buffer = model.replay_buffer
+    model.learn(3)
+    assert buffer._episode_lengths[0] == 3 and np.isneginf(buffer.mc_returns[:3, 0]).all()
+    model.learn(4)  # reset_num_timesteps=True resets the env; the new episode ends at its 4th step
+    assert buffer.pos == 7 and buffer.timeouts[6, 0]
+    # the new episode, and only it, got its returns: the 3 abandoned steps are not taken as its beginning
+    assert np.isfinite(buffer.mc_returns[3:7, 0]).all()
+    assert np.isneginf(buffer.mc_returns[:3, 0]).all()
+    assert buffer._episode_lengths[0] == 0
+
+
+def _trained_weights(cls, seed, dataset):
+    model = cls(
+        "MlpPolicy",
+        PointEnv(max_steps=5),
+        replay_buffer_kwargs=dict(dataset=dataset),
+        policy_kwargs=TINY,
+        precision="fp32",
+        device="cpu",
+        batch_size=16,
+        cql_n_actions=2,
+        learning_starts=0,
+        train_freq=1,
+        gradient_steps=1,
+        cql_lagrange=True,
+        seed=seed,
+    )
+    model.pretrain(5)
+    model.learn(15)  # three online episodes, so online rows and their returns are in the batches
+    assert model._n_updates == 20
+    weights = {f"policy.{k}": v.clone() for k, v in model.policy.state_dict().items()}
+    weights["log_ent_coef"] = model.log_ent_coef.detach().clone()
+    weights["log_alpha_prime"] = model.log_alpha_prime.detach().clone()
+    return weights
+
+
+@pytest.mark.parametrize("cls", [CQL, CalQL])
+def test_same_seed_same_weights_after_offline_and_online_steps(cls, point_dataset):
+    threads = th.get_num_threads()
+    deterministic = th.are_deterministic_algorithms_enabled()
+    th.set_num_threads(1)
+    th.use_deterministic_algorithms(True)
+    try:
+        first, second = (_trained_weights(cls, 3, point_dataset) for _ in range(2))
+        other = _trained_weights(cls, 4, point_dataset)
+    finally:
+        th.set_num_threads(threads)
+        th.use_deterministic_algorithms(deterministic)
+    assert first.keys() == second.keys()
+    for name, value in first.items():
+        assert th.equal(value, second[name]), name
+    assert not all(th.equal(value, other[name]) for name, value in first.items())
