@@ -67,6 +67,12 @@ def _add_train_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--mixing", default=None, metavar="SPEC", help="road, road:c=0.5, fixed:0.3, buffer, decreasing, uniform, ..."
     )
+    parser.add_argument(
+        "--download",
+        action="store_true",
+        default=None,
+        help="download a Minari dataset that is not in the local store (Minari's own download; default: never)",
+    )
     parser.add_argument("--offline-steps", type=int, default=None, metavar="N", help="offline gradient steps")
     parser.add_argument("--online-steps", type=int, default=None, metavar="N", help="online environment steps")
     parser.add_argument("--seed", type=int, default=None, metavar="S")
@@ -91,7 +97,7 @@ def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
     from sb3_road.config import parse_overrides
 
     overrides = parse_overrides(args.param)
-    keys = ("algo", "dataset", "mixing", "offline_steps", "online_steps", "seed", "eval_every", "eval_episodes", "device")
+    keys = ("algo", "dataset", "download", "mixing", "offline_steps", "online_steps", "seed", "eval_every", "eval_episodes", "device")
     for key in (*keys, "pretrained"):
         value = getattr(args, key)
         if value is not None:
@@ -180,6 +186,12 @@ def _add_demo_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", default="runs/demo", metavar="DIR", help="where the runs and the plot go")
     parser.add_argument("--maze", default="umaze", choices=["umaze", "medium", "large"])
     parser.add_argument("--dataset-steps", type=int, default=20_000, help="transitions of the generated dataset")
+    parser.add_argument(
+        "--download",
+        action="store_true",
+        default=None,
+        help="download a Minari dataset that is not in the local store (Minari's own download; default: never)",
+    )
     parser.add_argument("--offline-steps", type=int, default=2_000)
     parser.add_argument("--online-steps", type=int, default=5_000)
     parser.add_argument("--eval-every", type=int, default=1_000)

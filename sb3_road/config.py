@@ -37,6 +37,7 @@ RUN_DEFAULTS: dict[str, Any] = {
     "env": None,  # environment id (``sb3_road.envs`` is imported first, so its ids are known)
     "algo": "calql",
     "dataset": None,  # Minari id, Minari folder, ``.npz`` path or OfflineDataset
+    "download": False,  # download a Minari id missing from the local store (Minari's own download), else never
     "mixing": "road",  # mixing spec, see ``sb3_road.mixing.parse_mixing_spec``
     "mixing_kwargs": {},  # extra arguments of the MixingCallback (update_every_episodes, reward, ...)
     "offline_fraction": 0.5,  # initial offline fraction m of the buffer (before the strategy's first choice)
@@ -307,6 +308,8 @@ def normalize_config(config: dict[str, Any]) -> dict[str, Any]:
             f"offline_steps={config['offline_steps']} needs an offline algorithm ({', '.join(OFFLINE_ALGORITHMS)}); "
             f"{config['algo']!r} only fine-tunes online with mixed replay: set offline_steps=0."
         )
+    if not isinstance(config["download"], bool):
+        raise ValueError(f"'download' must be true or false, got {config['download']!r}.")
     if config["device"] not in ("cpu", "cuda", "auto") and not str(config["device"]).startswith("cuda:"):
         raise ValueError(f"device must be cpu, cuda or auto, not {config['device']!r}.")
     if config["env"] is None:
@@ -449,9 +452,10 @@ def make_env_factory(env_id: str, env_kwargs: dict[str, Any] | None = None):
     return make_env
 
 
-def load_dataset(source: Any):
+def load_dataset(source: Any, download: bool = False):
     """
     :param source: Minari id or folder, ``.npz`` path, or OfflineDataset
+    :param download: download a Minari id that is not in the local store (``download: true``, ``--download``)
     :return: the OfflineDataset
     """
     from sb3_road import OfflineDataset
@@ -461,7 +465,7 @@ def load_dataset(source: Any):
     if source is None:
         raise ValueError("No dataset given: set 'dataset' (a Minari id, a Minari folder or an .npz file) or pass --dataset.")
     try:
-        return OfflineDataset.load(source)
+        return OfflineDataset.load(source, download=download)
     except ValueError:
         raise
     except Exception as error:
@@ -530,7 +534,7 @@ def build_model(
     make_env = make_env_factory(resolved["env"], resolved["env_kwargs"])
     if env is None:
         env = make_env()
-    dataset = load_dataset(resolved["dataset"])
+    dataset = load_dataset(resolved["dataset"], download=resolved["download"])
     observation_space = getattr(env, "observation_space", None)
     action_space = getattr(env, "action_space", None)
     try:

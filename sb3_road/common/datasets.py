@@ -212,28 +212,31 @@ class OfflineDataset:
         return path
 
     @classmethod
-    def from_minari(cls, dataset_id_or_path: str | os.PathLike) -> "OfflineDataset":
+    def from_minari(cls, dataset_id_or_path: str | os.PathLike, download: bool = False) -> "OfflineDataset":
         """
         Read a Minari dataset from the local store (``MINARI_DATASETS_PATH``, default ``~/.minari/datasets``)
-        or from a dataset folder. Nothing is downloaded.
+        or from a dataset folder. Nothing is downloaded unless ``download=True``.
 
         Dict observations (PointMaze, AntMaze, Kitchen) are flattened with ``gymnasium.spaces.flatten``
         over the dataset's observation space, which is what ``gymnasium.wrappers.FlattenObservation``
         does to the matching environment.
 
         :param dataset_id_or_path: a Minari id such as ``D4RL/door/human-v2``, or a path to a dataset folder
+        :param download: when the id is not in the local store, fetch it with Minari's own
+            ``minari.download_dataset`` first (needs a network)
         :return: the dataset
         """
-        from sb3_road.common.minari_io import load_minari_dataset
+        from sb3_road.common.minari_io import read_minari_dataset
 
-        return load_minari_dataset(cls, dataset_id_or_path)
+        return cls(**read_minari_dataset(dataset_id_or_path, download_missing=download))
 
     @classmethod
-    def load(cls, source: "str | os.PathLike | OfflineDataset") -> "OfflineDataset":
+    def load(cls, source: "str | os.PathLike | OfflineDataset", download: bool = False) -> "OfflineDataset":
         """
         Resolve a dataset given as an ``OfflineDataset``, an ``.npz`` path or a Minari id / folder.
 
         :param source: the dataset or where to read it
+        :param download: download a Minari id that is not in the local store (see :meth:`from_minari`)
         :return: the dataset
         """
         if isinstance(source, OfflineDataset):
@@ -243,7 +246,7 @@ class OfflineDataset:
         text = os.fspath(source)
         if text.endswith(".npz"):
             return cls.from_npz(text)
-        return cls.from_minari(text)
+        return cls.from_minari(text, download=download)
 
     # ------------------------------------------------------------------ properties
     def __len__(self) -> int:

@@ -1,13 +1,16 @@
-"""Reading Minari datasets from the local store into flat arrays (minari is imported here only)."""
+"""
+Reading Minari datasets from the local store into flat arrays (minari is imported here only).
+
+This module knows nothing of :class:`~sb3_road.common.datasets.OfflineDataset`: it returns the arrays and metadata,
+and ``OfflineDataset.from_minari`` builds the dataset from them (``datasets`` depends on ``minari_io``, never the
+other way round).
+"""
 
 import os
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from gymnasium import spaces
-
-if TYPE_CHECKING:
-    from sb3_road.common.datasets import OfflineDataset
 
 
 def flatten_batch(space: spaces.Space, values: Any) -> np.ndarray:
@@ -40,7 +43,25 @@ def _data_folder(path: str) -> str | None:
     return None
 
 
-def _open(dataset_id_or_path: str):
+def download(dataset_id: str) -> None:
+    """
+    Fetch a dataset from Minari's remote into the local store, with Minari's own ``minari.download_dataset``.
+    Only called when asked (``download=True``, ``sb3-road train --download``).
+
+    :param dataset_id: a Minari id such as ``D4RL/antmaze/large-diverse-v1``
+    """
+    import minari
+
+    try:
+        minari.download_dataset(dataset_id)
+    except Exception as error:
+        raise ValueError(
+            f"Could not download the Minari dataset '{dataset_id}' ({type(error).__name__}: {error}). Check the id "
+            "(`minari list remote`) and the network, or copy the dataset into the local store by hand."
+        ) from error
+
+
+def _open(dataset_id_or_path: str, download_missing: bool = False):
     import minari
     from minari.dataset.minari_dataset import MinariDataset
     from minari.storage.datasets_root_dir import get_dataset_path
@@ -53,32 +74,39 @@ def _open(dataset_id_or_path: str):
             )
         return MinariDataset(folder)
     folder = _data_folder(str(get_dataset_path(dataset_id_or_path)))
+    if folder is None and download_missing:
+        download(dataset_id_or_path)
+        folder = _data_folder(str(get_dataset_path(dataset_id_or_path)))
     if folder is None:
         root = os.environ.get("MINARI_DATASETS_PATH", os.path.join("~", ".minari", "datasets"))
         local = sorted(minari.list_local_datasets())
         raise ValueError(
             f"The Minari dataset '{dataset_id_or_path}' is not in the local store ({root}). "
-            f"Local datasets: {local if local else 'none'}. sb3_road never downloads: fetch it on a machine with "
-            f"internet (`minari download {dataset_id_or_path}`) and copy it into the store, point "
+            f"Local datasets: {local if local else 'none'}. Download it with `sb3-road train --download` "
+            f"(`download: true` in a config, `OfflineDataset.from_minari(..., download=True)`) or "
+            f"`minari download {dataset_id_or_path}` on a machine with internet and copy it into the store, point "
             "MINARI_DATASETS_PATH at a store that has it, or generate one here with `sb3-road collect`."
         )
     return MinariDataset(folder)
 
 
-def load_minari_dataset(cls: "type[OfflineDataset]", dataset_id_or_path: str | os.PathLike) -> "OfflineDataset":
+def read_minari_dataset(dataset_id_or_path: str | os.PathLike, download_missing: bool = False) -> dict[str, Any]:
     """
-    Read every episode of a Minari dataset into an :class:`~sb3_road.common.datasets.OfflineDataset`.
+    Read every episode of a Minari dataset into flat D4RL-style arrays.
 
-    :param cls: the dataset class to build
     :param dataset_id_or_path: a Minari id or a dataset folder
-    :return: the dataset
+    :param download_missing: download an id that is not in the local store with Minari's own download
+        (default: never download)
+    :return: the keyword arguments of ``OfflineDataset``: ``observations``, ``actions``, ``rewards``,
+        ``next_observations``, ``terminals``, ``timeouts``, ``ref_min_score``, ``ref_max_score`` and ``source``
+        (the id, or the folder as an absolute path)
     """
     source = os.fspath(dataset_id_or_path)
     if os.path.isdir(source):
         # a folder is stored absolute, so that a saved model loads from any working directory
         source = os.path.abspath(source)
     try:
-        dataset = _open(source)
+        dataset = _open(source, download_missing)
     except ValueError:
         raise
     except Exception as error:
@@ -107,7 +135,7 @@ def load_minari_dataset(cls: "type[OfflineDataset]", dataset_id_or_path: str | o
     if not columns["obs"]:
         raise ValueError(f"The Minari dataset '{source}' is empty (0 episodes).")
     metadata = dataset.storage.metadata
-    return cls(
+    return dict(
         observations=np.concatenate(columns["obs"]),
         actions=np.concatenate(columns["actions"]),
         rewards=np.concatenate(columns["rewards"]),
