@@ -46,6 +46,31 @@ def adroit_env_id(task: str) -> str:
     return f"{NAMESPACE}/{task}-binary-v0"
 
 
+#: The start of gymnasium-robotics' import-time notice about the Adroit dense rewards, which sb3_road never uses.
+ADROIT_DENSE_REWARD_NOTICE = "AdroitHandRelocateDense-v1, AdroitHandHammerDense-v1, AdroitHandDoorDense-v1"
+
+
+def _silence_adroit_dense_reward_notice() -> None:
+    """
+    gymnasium-robotics prints, on stderr when it is imported, a notice that its Adroit dense rewards changed in
+    v1.2.1 (a ``farama_notifications`` entry for its version, not a Python warning). sb3_road's Adroit tasks are
+    binary and never compute that reward, so the notice is noise on every command. Drop exactly that entry, and
+    only when it is that notice; every other notice and warning is left alone.
+    """
+    try:
+        from importlib.metadata import version
+
+        from farama_notifications import notifications
+
+        robotics = notifications.get("gymnasium_robotics", {})
+        installed = version("gymnasium-robotics")
+    except Exception:  # not installed: nothing would be printed
+        return
+    text = robotics.get(installed)
+    if isinstance(text, str) and text.startswith(ADROIT_DENSE_REWARD_NOTICE) and "reward functions were updated" in text:
+        del robotics[installed]
+
+
 def _register_all() -> list[str]:
     from sb3_road.envs.adroit import ADROIT_MAX_EPISODE_STEPS, ADROIT_TASKS
     from sb3_road.envs.kitchen import KITCHEN_COMPLETE_TASKS, KITCHEN_MAX_EPISODE_STEPS, KITCHEN_MIXED_TASKS
@@ -84,6 +109,7 @@ def _register_all() -> list[str]:
     return ids
 
 
+_silence_adroit_dense_reward_notice()
 #: All ids registered by this module.
 ENV_IDS: list[str] = _register_all()
 
