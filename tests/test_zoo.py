@@ -69,6 +69,18 @@ def test_zoo_train_runs_through_rl_zoo3(tmp_path, zoo_config, algo, capsys):
     assert list(evaluations["timesteps"]) == [30, 60]  # rl-zoo3's own EvalCallback
     assert os.path.isfile(os.path.join(run_dir, "best_model.zip"))
     assert os.path.isfile(os.path.join(run_dir, "sb3_road_test-Point-v0", "config.yml"))
+    # the run files of `sb3-road train`: the normalized score in rl-zoo3's evaluation rows, the mixing history
+    from sb3_road.plots import load_run
+
+    run = load_run(run_dir)
+    assert (run.task, run.method(), run.seed, run.config["algo"]) == (ENV_ID, "road:c=0.5", 3, algo)
+    steps, scores = run.scores()
+    assert list(steps) == [30, 60]
+    # PointEnv is scored with the dataset's reference scores 0 and 1: the mean return of rl-zoo3's own evaluation
+    np.testing.assert_allclose(scores, evaluations["results"].mean(axis=1))
+    assert "time/offline_gradient_steps" in run.progress and "train/critic_loss" in run.progress
+    history_steps, ratios, _ = run.mixing_history
+    assert list(history_steps) == [20, 40, 60] and set(ratios) <= set(UCB().arms)
 
 
 def test_mixing_spec_callback():
