@@ -1,0 +1,70 @@
+"""
+Sphinx configuration of the sb3_road documentation site.
+
+Build it from the repository root with ``python -m sphinx -W -b html docs docs/_build/html`` (``make docs``);
+``tests/test_docs.py`` runs the same build with warnings as errors. The pages are the Markdown files of this folder
+(read by myst-parser, so that they stay readable on GitHub as they are) and the API reference that autodoc makes
+from the docstrings.
+"""
+
+import os
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(HERE))  # the checkout's sb3_road, not another installed copy
+
+import sb3_road  # noqa: E402
+
+project = "sb3_road"
+author = "sb3_road contributors"
+copyright = "sb3_road contributors, MIT license"  # noqa: A001
+version = release = sb3_road.__version__
+
+extensions = ["myst_parser", "sphinx.ext.autodoc"]
+source_suffix = {".md": "markdown"}
+root_doc = "index"
+exclude_patterns = ["_build", "Thumbs.db", ".DS_Store"]
+
+# Markdown: `#heading` anchors for the headings of the pages (levels 1 to 3), so that links to them are checked
+myst_heading_anchors = 3
+myst_enable_extensions = ["dollarmath"]
+
+# autodoc: members in source order, type hints in the signature, documented members only
+autodoc_member_order = "bysource"
+autodoc_typehints = "signature"
+autodoc_default_options = {"members": True, "show-inheritance": True}
+
+html_theme = "alabaster"
+html_title = f"sb3_road {release}"
+html_static_path: list[str] = []
+
+# The guides: every Markdown page of docs/ that no toctree of index.md lists is added to its "Guides" toctree,
+# so that a new page (docs/sweep.md, ...) is on the site as soon as it lands, and never an orphan.
+FRONT_PAGES = ("index", "getting_started", "own_algorithm", "results", "api", "changelog")
+GUIDES_MARKER = "<!-- more guides -->"
+
+
+def _listed_pages(index_text: str) -> set[str]:
+    listed, inside = set(), False
+    for line in index_text.splitlines():
+        stripped = line.strip()
+        if stripped.startswith("```{toctree}"):
+            inside = True
+        elif inside and stripped.startswith("```"):
+            inside = False
+        elif inside and stripped and not stripped.startswith(":"):
+            listed.add(stripped)
+    return listed
+
+
+def _add_unlisted_guides(app, docname: str, source: list[str]) -> None:
+    if docname != "index" or GUIDES_MARKER not in source[0]:
+        return
+    listed = _listed_pages(source[0])
+    pages = sorted(name[:-3] for name in os.listdir(HERE) if name.endswith(".md"))
+    extra = [page for page in pages if page not in listed and page not in FRONT_PAGES]
+    source[0] = source[0].replace(GUIDES_MARKER, "\n".join(extra))
+
+
+def setup(app):
+    app.connect("source-read", _add_unlisted_guides)
