@@ -53,7 +53,9 @@ def main() -> None:
     print("Minari observation space:", raw.observation_space)
     print(f"flattened to {dataset.observations.shape[1]} entries (gymnasium.spaces.flatten, the Dict's keys in order)")
     lengths = np.diff(np.concatenate([[0], dataset.episode_ends]))
-    print(f"episodes: {dataset.num_episodes} (lengths {lengths.min()} to {lengths.max()}), terminals {dataset.terminals.sum()}")
+    print(
+        f"episodes: {dataset.num_episodes} (lengths {lengths.min()} to {lengths.max()}), terminals {dataset.terminals.sum()}"
+    )
     print(f"reference scores: min {dataset.ref_min_score}, max {dataset.ref_max_score}")
     returns = episode_returns_to_go(dataset.rewards, dataset.episode_ends, dataset.terminals, gamma=0.99)
     print(f"Monte-Carlo returns (gamma 0.99): mean {returns.mean():.3f}, max {returns.max():.3f}")

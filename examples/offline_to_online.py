@@ -62,7 +62,9 @@ def main() -> None:
         seed=args.seed,
     )
     model.pretrain(size["offline_steps"])  # offline: batches of the dataset alone
-    print(f"after {size['offline_steps']} offline steps: normalized score {evaluate(model, env_id, size['eval_episodes']):.2f}")
+    print(
+        f"after {size['offline_steps']} offline steps: normalized score {evaluate(model, env_id, size['eval_episodes']):.2f}"
+    )
 
     road = ROADCallback(seed=args.seed)  # UCB over m in {0.1, ..., 0.5}, c = 1; one update per finished episode
     model.learn(size["online_steps"], callback=road)  # online: ROAD writes m into the buffer before each update

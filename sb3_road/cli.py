@@ -97,7 +97,18 @@ def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
     from sb3_road.config import parse_overrides
 
     overrides = parse_overrides(args.param)
-    keys = ("algo", "dataset", "download", "mixing", "offline_steps", "online_steps", "seed", "eval_every", "eval_episodes", "device")
+    keys = (
+        "algo",
+        "dataset",
+        "download",
+        "mixing",
+        "offline_steps",
+        "online_steps",
+        "seed",
+        "eval_every",
+        "eval_episodes",
+        "device",
+    )
     for key in (*keys, "pretrained"):
         value = getattr(args, key)
         if value is not None:

@@ -7,7 +7,7 @@ import pytest
 
 pytest.importorskip("gymnasium_robotics")
 
-from sb3_road.envs import ADROIT_DENSE_REWARD_NOTICE  # noqa: E402
+from sb3_road.envs import ADROIT_DENSE_REWARD_NOTICE
 
 
 def _stderr(code: str) -> str:
