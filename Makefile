@@ -1,4 +1,4 @@
-LINT_PATHS = sb3_road/ tests/ benchmarks/
+LINT_PATHS = sb3_road/ tests/ benchmarks/ examples/
 
 test:
 	python -m pytest -n 2 tests/
@@ -13,4 +13,7 @@ format:
 type:
 	mypy sb3_road/
 
-.PHONY: test lint format type
+docs:
+	python -m sphinx -W --keep-going -b html docs docs/_build/html
+
+.PHONY: test lint format type docs

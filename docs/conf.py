@@ -57,6 +57,20 @@ def _listed_pages(index_text: str) -> set[str]:
     return listed
 
 
+# Files outside docs/ that a page of the site includes: a guide's link to one (which works on GitHub) points at
+# the page that includes it, in the site's build only.
+INCLUDED_ELSEWHERE = {
+    "../benchmarks/README.md": "results.md#benchmarks",
+    "../benchmarks/study/README.md": "results.md#the-study",
+    "../CHANGELOG.md": "changelog.md",
+}
+
+
+def _point_links_at_included_copies(app, docname: str, source: list[str]) -> None:
+    for target, page in INCLUDED_ELSEWHERE.items():
+        source[0] = source[0].replace(f"]({target})", f"]({page})")
+
+
 def _add_unlisted_guides(app, docname: str, source: list[str]) -> None:
     if docname != "index" or GUIDES_MARKER not in source[0]:
         return
@@ -68,3 +82,4 @@ def _add_unlisted_guides(app, docname: str, source: list[str]) -> None:
 
 def setup(app):
     app.connect("source-read", _add_unlisted_guides)
+    app.connect("source-read", _point_links_at_included_copies)

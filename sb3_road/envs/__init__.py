@@ -1,9 +1,9 @@
 """
 The paper's tasks as gymnasium environments, registered on ``import sb3_road.envs``.
 
-=================================  ======================================================================
-id                                 task
-=================================  ======================================================================
+=====================================  ==================================================================
+id                                     task
+=====================================  ==================================================================
 ``sb3_road/PointMaze-UMaze-Eval-v0``   PointMaze, D4RL eval start/goal, sparse reward, flat observations
 ``sb3_road/PointMaze-Medium-Eval-v0``  (also ``-Large-``)
 ``sb3_road/AntMaze-UMaze-Eval-v0``     AntMaze (v4), same (also ``-Medium-``, ``-Large-``)
@@ -11,7 +11,7 @@ id                                 task
                                        ``relocate``, ``hammer``)
 ``sb3_road/kitchen-v0``                FrankaKitchen-v1, microwave/kettle/light switch/slide cabinet
 ``sb3_road/kitchen-mixed-v0``          FrankaKitchen-v1, microwave/kettle/bottom burner/light switch
-=================================  ======================================================================
+=====================================  ==================================================================
 
 gymnasium-robotics is only imported when one of them is made.
 """
