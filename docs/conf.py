@@ -17,7 +17,7 @@ import sb3_road  # noqa: E402
 
 project = "sb3_road"
 author = "sb3_road contributors"
-copyright = "sb3_road contributors, MIT license"  # noqa: A001
+copyright = "sb3_road contributors, MIT license"
 version = release = sb3_road.__version__
 
 extensions = ["myst_parser", "sphinx.ext.autodoc"]
