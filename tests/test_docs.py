@@ -53,6 +53,20 @@ def test_broken_internal_links_fail_the_build(tmp_path):
     assert "a-section" not in result.stderr  # the good link resolved
 
 
+def test_a_new_guide_joins_the_site(tmp_path):
+    # a page that lands in docs/ without an entry in index.md is added to the Guides toctree, not left an orphan
+    source = tmp_path / "docs"
+    source.mkdir()
+    shutil.copy(os.path.join(DOCS, "conf.py"), source)
+    (source / "index.md").write_text("# Index\n\n```{toctree}\n:caption: Guides\n\nlisted\n<!-- more guides -->\n```\n")
+    (source / "listed.md").write_text("# Listed\n")
+    (source / "sweep.md").write_text("# Sweeps\n\nSee [the listed page](listed.md).\n")
+    result = sphinx_build(str(source), str(tmp_path / "html"))
+    assert result.returncode == 0, result.stderr[-3000:]
+    index = (tmp_path / "html" / "index.html").read_text()
+    assert 'href="listed.html"' in index and 'href="sweep.html"' in index
+
+
 def _public_objects():
     for name in sb3_road.__all__:
         value = getattr(sb3_road, name)
