@@ -8,6 +8,7 @@ from the docstrings.
 """
 
 import os
+import re
 import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -64,11 +65,23 @@ INCLUDED_ELSEWHERE = {
     "../benchmarks/study/README.md": "results.md#the-study",
     "../CHANGELOG.md": "changelog.md",
 }
+OUTSIDE_LINK = re.compile(r"\[([^\]]*)\]\((\.\./[^)\s#]+)\)")
 
 
-def _point_links_at_included_copies(app, docname: str, source: list[str]) -> None:
-    for target, page in INCLUDED_ELSEWHERE.items():
-        source[0] = source[0].replace(f"]({target})", f"]({page})")
+def _outside_link(match: re.Match) -> str:
+    text, target = match.group(1), match.group(2)
+    if target in INCLUDED_ELSEWHERE:
+        return f"[{text}]({INCLUDED_ELSEWHERE[target]})"
+    path = os.path.normpath(os.path.join(HERE, target))
+    if not os.path.exists(path):
+        return match.group(0)  # left as it is: the build reports the broken link
+    # another file of the repository (a config, a script): named by its path, since the site does not hold it
+    name = os.path.relpath(path, os.path.dirname(HERE))
+    return text if text.strip("`") == name else f"{text} (`{name}`)"
+
+
+def _rewrite_outside_links(app, docname: str, source: list[str]) -> None:
+    source[0] = OUTSIDE_LINK.sub(_outside_link, source[0])
 
 
 def _add_unlisted_guides(app, docname: str, source: list[str]) -> None:
@@ -82,4 +95,4 @@ def _add_unlisted_guides(app, docname: str, source: list[str]) -> None:
 
 def setup(app):
     app.connect("source-read", _add_unlisted_guides)
-    app.connect("source-read", _point_links_at_included_copies)
+    app.connect("source-read", _rewrite_outside_links)

@@ -46,11 +46,15 @@ def test_broken_internal_links_fail_the_build(tmp_path):
     (source / "index.md").write_text(
         "# Index\n\n```{toctree}\nother\n```\n\nSee [the other page](other.md#a-section) and [a page](missing.md).\n"
     )
-    (source / "other.md").write_text("# Other\n\n## A section\n\nBack to [a heading that is not there](index.md#nowhere).\n")
+    (tmp_path / "settings.yml").write_text("a: 1\n")  # a file of the repository outside docs/
+    (source / "other.md").write_text(
+        "# Other\n\n## A section\n\nBack to [a heading that is not there](index.md#nowhere). "
+        "The [settings](../settings.yml) exist, [the old settings](../old-settings.yml) do not.\n"
+    )
     result = sphinx_build(str(source), str(tmp_path / "html"))
     assert result.returncode != 0
-    assert "missing" in result.stderr and "nowhere" in result.stderr
-    assert "a-section" not in result.stderr  # the good link resolved
+    assert "missing" in result.stderr and "nowhere" in result.stderr and "old-settings.yml" in result.stderr
+    assert "a-section" not in result.stderr and "'../settings.yml'" not in result.stderr  # the good links resolved
 
 
 def test_a_new_guide_joins_the_site(tmp_path):
