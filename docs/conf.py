@@ -73,9 +73,10 @@ def _outside_link(match: re.Match) -> str:
     if target in INCLUDED_ELSEWHERE:
         return f"[{text}]({INCLUDED_ELSEWHERE[target]})"
     path = os.path.normpath(os.path.join(HERE, target))
-    if not os.path.exists(path):
-        return match.group(0)  # left as it is: the build reports the broken link
-    # another file of the repository (a config, a script): named by its path, since the site does not hold it
+    if not target.endswith(".md") or not os.path.exists(path):
+        # left to myst: another existing file (a config, a script) becomes a download link; a missing one fails
+        return match.group(0)
+    # a Markdown file of the repository that the site does not hold (Sphinx would look for it as a page): its path
     name = os.path.relpath(path, os.path.dirname(HERE))
     return text if text.strip("`") == name else f"{text} (`{name}`)"
 

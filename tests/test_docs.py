@@ -46,15 +46,17 @@ def test_broken_internal_links_fail_the_build(tmp_path):
     (source / "index.md").write_text(
         "# Index\n\n```{toctree}\nother\n```\n\nSee [the other page](other.md#a-section) and [a page](missing.md).\n"
     )
-    (tmp_path / "settings.yml").write_text("a: 1\n")  # a file of the repository outside docs/
+    (tmp_path / "settings.yml").write_text("a: 1\n")  # files of the repository outside docs/
+    (tmp_path / "NOTES.md").write_text("# Notes\n")
     (source / "other.md").write_text(
         "# Other\n\n## A section\n\nBack to [a heading that is not there](index.md#nowhere). "
-        "The [settings](../settings.yml) exist, [the old settings](../old-settings.yml) do not.\n"
+        "The [settings](../settings.yml) and [notes](../NOTES.md) exist, [the old settings](../old-settings.yml) do not.\n"
     )
     result = sphinx_build(str(source), str(tmp_path / "html"))
     assert result.returncode != 0
     assert "missing" in result.stderr and "nowhere" in result.stderr and "old-settings.yml" in result.stderr
-    assert "a-section" not in result.stderr and "'../settings.yml'" not in result.stderr  # the good links resolved
+    for good in ("a-section", "'../settings.yml'", "NOTES"):
+        assert good not in result.stderr  # the good links resolved
 
 
 def test_a_new_guide_joins_the_site(tmp_path):
