@@ -1,9 +1,9 @@
 """
 The paper's tasks as gymnasium environments, registered on ``import sb3_road.envs``.
 
-=================================  ======================================================================
-id                                 task
-=================================  ======================================================================
+=====================================  ==================================================================
+id                                     task
+=====================================  ==================================================================
 ``sb3_road/PointMaze-UMaze-Eval-v0``   PointMaze, D4RL eval start/goal, sparse reward, flat observations
 ``sb3_road/PointMaze-Medium-Eval-v0``  (also ``-Large-``)
 ``sb3_road/AntMaze-UMaze-Eval-v0``     AntMaze (v4), same (also ``-Medium-``, ``-Large-``)
@@ -11,7 +11,7 @@ id                                 task
                                        ``relocate``, ``hammer``)
 ``sb3_road/kitchen-v0``                FrankaKitchen-v1, microwave/kettle/light switch/slide cabinet
 ``sb3_road/kitchen-mixed-v0``          FrankaKitchen-v1, microwave/kettle/bottom burner/light switch
-=================================  ======================================================================
+=====================================  ==================================================================
 
 gymnasium-robotics is only imported when one of them is made.
 """
@@ -44,6 +44,31 @@ def adroit_env_id(task: str) -> str:
     :return: e.g. ``sb3_road/door-binary-v0``
     """
     return f"{NAMESPACE}/{task}-binary-v0"
+
+
+#: The start of gymnasium-robotics' import-time notice about the Adroit dense rewards, which sb3_road never uses.
+ADROIT_DENSE_REWARD_NOTICE = "AdroitHandRelocateDense-v1, AdroitHandHammerDense-v1, AdroitHandDoorDense-v1"
+
+
+def _silence_adroit_dense_reward_notice() -> None:
+    """
+    gymnasium-robotics prints, on stderr when it is imported, a notice that its Adroit dense rewards changed in
+    v1.2.1 (a ``farama_notifications`` entry for its version, not a Python warning). sb3_road's Adroit tasks are
+    binary and never compute that reward, so the notice is noise on every command. Drop exactly that entry, and
+    only when it is that notice; every other notice and warning is left alone.
+    """
+    try:
+        from importlib.metadata import version
+
+        from farama_notifications import notifications
+
+        robotics = notifications.get("gymnasium_robotics", {})
+        installed = version("gymnasium-robotics")
+    except Exception:  # not installed: nothing would be printed
+        return
+    text = robotics.get(installed)
+    if isinstance(text, str) and text.startswith(ADROIT_DENSE_REWARD_NOTICE) and "reward functions were updated" in text:
+        del robotics[installed]
 
 
 def _register_all() -> list[str]:
@@ -84,6 +109,7 @@ def _register_all() -> list[str]:
     return ids
 
 
+_silence_adroit_dense_reward_notice()
 #: All ids registered by this module.
 ENV_IDS: list[str] = _register_all()
 
