@@ -55,6 +55,8 @@ from sb3_road.common.checkpoints import (
     save_checkpoint,
 )
 from sb3_road.common.guards import NonFiniteGuard, TrainingStopped, check_finite_parameters
+from sb3_road.common.progress import describe
+from sb3_road.common.progress import progress_bar as make_progress_bar
 from sb3_road.config import OFFLINE_ALGORITHMS, BuildInfo, build_model, make_env_factory, resolve_config
 
 RUN_FILES = ("config.yml", "progress.csv", "model.zip")
@@ -231,20 +233,14 @@ class EvalAndProgressCallback(BaseCallback):
     def _update_postfix(self) -> None:
         if self.bar is None:
             return
-        postfix = {}
-        ratio = self._mixing_ratio()
-        if ratio is not None:
-            postfix["m"] = f"{ratio:.2f}"
-        if self.result.evaluations:
-            postfix["score"] = f"{self.result.evaluations[-1][1]:.3f}"
-        self.bar.set_postfix(postfix, refresh=False)
+        score = self.result.evaluations[-1][1] if self.result.evaluations else None
+        self.bar.set_description(describe("online fine-tuning", self._mixing_ratio(), score), refresh=False)
 
     def _on_training_start(self) -> None:
         self._start = int(self.model.num_timesteps)
         if self.progress_bar:
-            from tqdm.auto import tqdm
-
-            self.bar = tqdm(total=self.total, desc="online fine-tuning", unit="step", dynamic_ncols=True, mininterval=0.5)
+            self.bar = make_progress_bar(self.total, describe("online fine-tuning", self._mixing_ratio()))
+            self._update_postfix()
 
     def _on_step(self) -> bool:
         step = int(self.model.num_timesteps)
@@ -281,7 +277,7 @@ class EvalAndProgressCallback(BaseCallback):
             if done:
                 model._episode_num += 1
                 if log_interval is not None and model._episode_num % log_interval == 0:
-                    model._dump_logs()
+                    model.dump_logs()
 
     def _collects_whole_episodes(self) -> bool:
         train_freq = getattr(self.model, "train_freq", None)
@@ -869,9 +865,7 @@ def _pretrain(model: Any, resolved: dict[str, Any], every: int, save: Callable[[
         return
     bar = None
     if progress_bar:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=target, initial=done, desc="offline pre-training", unit="step", dynamic_ncols=True)
+        bar = make_progress_bar(target, describe("offline pre-training", 1.0), initial=done)
     while done < target:
         step = min(target, (done // every + 1) * every)
         model.pretrain(step - done)  # identical weights to one call: the same gradient steps in the same order

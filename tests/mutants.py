@@ -162,7 +162,7 @@ MUTANTS = [
         "sb3_road/cli.py",
         "        return 130\n",
         "        return 1\n",
-        ("tests/test_cli.py::test_console_script_ctrl_c_exits_130_and_leaves_nothing",),
+        ("tests/test_cli.py::test_console_script_ctrl_c_exits_130_and_can_be_resumed",),
     ),
     # the mixing figure
     Mutant(

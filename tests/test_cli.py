@@ -283,7 +283,7 @@ def test_console_script_exit_codes(tmp_path):
     assert len(result.stderr.strip().splitlines()) == 1 and not out.exists()
 
 
-def test_console_script_ctrl_c_exits_130_and_leaves_nothing(tmp_path):
+def test_console_script_ctrl_c_exits_130_and_can_be_resumed(tmp_path):
     dataset = _pendulum_dataset(str(tmp_path / "pendulum.npz"))
     out = tmp_path / "runs" / "interrupted"
     argv = ["train", "--env", "Pendulum-v1", "--dataset", dataset, "--mixing", "fixed:0.5", "--out", str(out)]
@@ -292,9 +292,9 @@ def test_console_script_ctrl_c_exits_130_and_leaves_nothing(tmp_path):
         [*_console_script(), *argv], env=_process_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
     try:
-        # pre-training has begun once the staging folder holds the resolved config
+        # pre-training has begun once the run folder holds the resolved config
         deadline = time.monotonic() + 90
-        while not glob.glob(str(tmp_path / "runs" / ".interrupted.tmp-*" / "config.yml")):
+        while not (out / "config.yml").is_file():
             assert process.poll() is None, process.communicate()
             assert time.monotonic() < deadline, "the run did not start within 90 s"
             time.sleep(0.1)
@@ -306,6 +306,7 @@ def test_console_script_ctrl_c_exits_130_and_leaves_nothing(tmp_path):
             process.kill()
             process.communicate()
     assert process.returncode == 130, stderr
-    assert "sb3-road train: interrupted; nothing was written to the output folder." in stderr
+    assert "sb3-road train: interrupted; continue the run with `sb3-road train --resume DIR`." in stderr
     assert "Traceback" not in stderr
-    assert not out.exists() and os.listdir(tmp_path / "runs") == []
+    # the run folder says it is not finished (docs/reliability.md), and holds no final model or summary
+    assert (out / "RUNNING").is_file() and not (out / "summary.yml").exists() and not (out / "model.zip").exists()

@@ -1,6 +1,5 @@
 import collections
 import math
-import warnings
 from typing import Any, ClassVar, TypeVar
 
 import torch as th
@@ -15,6 +14,8 @@ from sb3_road.common.allocator import keep_freed_memory
 from sb3_road.common.buffers import MixedReplayBuffer
 from sb3_road.common.policy_expansion import PolicyExpansion
 from sb3_road.common.precision import resolve_precision
+from sb3_road.common.progress import describe
+from sb3_road.common.progress import progress_bar as make_progress_bar
 from sb3_road.cql.policies import CQLActor, CQLPolicy, MlpPolicy
 
 SelfCQL = TypeVar("SelfCQL", bound="CQL")
@@ -439,11 +440,7 @@ class CQL(SAC):
             self.set_logger(configure_logger(self.verbose, self.tensorboard_log, self.__class__.__name__, True))
         bar = None
         if progress_bar:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                from tqdm.rich import tqdm
-
-                bar = tqdm(total=gradient_steps, desc="offline pre-training")
+            bar = make_progress_bar(gradient_steps, describe("offline pre-training", 1.0))
         done = 0
         with buffer.offline_only():
             while done < gradient_steps:
