@@ -1,5 +1,4 @@
 import csv
-import glob
 import os
 import shutil
 import signal

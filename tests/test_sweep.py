@@ -233,13 +233,17 @@ def test_gpus_per_trial_without_gpu(ray_cluster, grid_dir, capsys):
 
 @pytest.mark.xdist_group("ray")
 def test_sweep_interrupted_and_resumed(ray_cluster, grid_dir, capsys):
+    # the second trial is long enough (600 steps) that the interrupt lands while it runs, however loaded the machine
     path = grid_dir({"task": two_tasks(grid_dir.dir)[:1], "mixing": ["road", "buffer"]}, name="resume.yml",
-                    params={"online_steps": 100})  # fmt: skip
+                    params={"online_steps": 600, "eval_every": 300})  # fmt: skip
     out = str(grid_dir.dir / "sweep")
     runs = os.path.join(out, "runs")
     first_name = "point-a-calql-road-s0"
-    # one trial at a time; interrupt once the first one is complete
-    _interrupt_when(lambda: os.path.isfile(os.path.join(runs, first_name, "summary.yml")))
+    # one trial at a time; interrupt once the first one is complete and the second has started
+    _interrupt_when(
+        lambda: os.path.isfile(os.path.join(runs, first_name, "summary.yml"))
+        and os.path.isfile(os.path.join(runs, "point-a-calql-buffer-s0", "config.yml"))
+    )
     first = run_sweep(path, out=out, cpus_per_trial=2, figures=False)
     assert first_name not in first.unfinished and first.unfinished, first.rows
     stamp = os.stat(os.path.join(runs, first_name, "summary.yml")).st_mtime_ns
@@ -259,7 +263,7 @@ def test_sweep_interrupted_and_resumed(ray_cluster, grid_dir, capsys):
         expected = RUN_FILES - ({"mixing_state.json"} if row["mixing"] == "buffer" else set())  # no strategy, no state
         assert row["status"] == "finished" and expected <= set(os.listdir(run_dir))
         assert yaml.safe_load(Path(run_dir, "config.yml").read_text()) == cell.config
-        assert _eval_steps(run_dir) == [0, 50, 100]
+        assert _eval_steps(run_dir) == [0, 300, 600]
         assert 0.0 <= float(row["final_normalized_score"]) <= 1.0 and 0.0 <= float(row["auc_normalized_score"]) <= 1.0
         assert float(row["wall_time_s"]) > 0
     assert os.path.isfile(os.path.join(out, "results.parquet"))
