@@ -10,8 +10,9 @@ Writes into ``--out``:
   normalized score over the online phase, trapezoids between evaluations), online steps, wall time;
 - ``pretrain.csv``: the score after pre-training of every pre-training run;
 - ``tables.md``: per task and backbone, mean ± standard error over seeds for every method; the best fixed ratio
-  (by final score) is marked, and each ROAD row says whether it is above it, within noise of it, or below it
-  (within noise: the difference of the means is at most twice its standard error);
+  (by final score, ties broken by the area under the curve) is marked, and each ROAD row says whether it is above
+  it, within noise of it, or below it (within noise: the difference of the means is at most twice its standard
+  error; not judged with one seed);
 - ``raw.tar.xz``: every run's ``config.yml``, ``progress.csv``, ``mixing_history.csv`` and ``summary.yml``.
 """
 
@@ -91,7 +92,8 @@ def tables(rows: list[dict]) -> str:
             }
             stats[method]["n"] = len(mine)
         fixed = [m for m in methods if m.startswith("fixed:")]
-        best = max(fixed, key=lambda m: stats[m]["final_score"][0]) if fixed else None
+        # ties of the final score (common with success rates) are broken by the area under the curve
+        best = max(fixed, key=lambda m: (stats[m]["final_score"][0], stats[m]["auc"][0])) if fixed else None
         lines += [f"### {task}, {backbone}", ""]
         lines += [
             "| method | seeds | after pre-training | lowest in first 10% | final | AUC | vs best fixed |",
@@ -103,7 +105,8 @@ def tables(rows: list[dict]) -> str:
             if method == best:
                 mark = "**best fixed**"
             elif best is not None and method.startswith("road"):
-                mark = _compare(s["final_score"], stats[best]["final_score"])
+                enough = s["n"] > 1 and stats[best]["n"] > 1
+                mark = _compare(s["final_score"], stats[best]["final_score"]) if enough else "n/a (one seed)"
             cells = [_fmt(*s[key]) for key in METRICS]
             lines.append(f"| {method} | {s['n']} | " + " | ".join(cells) + f" | {mark} |")
         lines.append("")
