@@ -316,26 +316,7 @@ class BalancedReplayBuffer(MixedReplayBuffer):
         self._sampled.append((leaves, self.last_offline_fraction))
         offline_inds = leaves[:n_offline] if n_offline > 0 else None
         online_flat = leaves[n_offline:] - self.offline_size if n_offline < batch_size else None
-        arrays = {name: self._gather(name, offline_inds, online_flat, batch_size) for name in self._offline}
-        if env is not None:
-            for name in ("observations", "next_observations"):
-                arrays[name] = self._normalize_obs(arrays[name], env).astype(np.float32, copy=False)
-            arrays["rewards"] = self._normalize_reward(arrays["rewards"], env).astype(np.float32, copy=False)
-        arrays["rewards"] = arrays["rewards"] * np.float32(self.reward_scale) + np.float32(self.reward_bias)
-        is_offline = np.zeros((batch_size, 1), dtype=bool)
-        is_offline[:n_offline] = True
-        arrays["is_offline"] = is_offline
-        fields = {name: self._tensor(array) for name, array in arrays.items()}
-        return MixedReplayBufferSamples(
-            fields["observations"],
-            fields["actions"],
-            fields["next_observations"],
-            fields["dones"],
-            fields["rewards"],
-            None,
-            fields["mc_returns"],
-            fields["is_offline"],
-        )
+        return self._samples(self._gather_on_host(offline_inds, online_flat, batch_size, n_offline, env))
 
     def state_actions(self, leaf_indices: np.ndarray, env: VecNormalize | None = None) -> tuple[th.Tensor, th.Tensor]:
         """

@@ -301,17 +301,36 @@ class MixedReplayBuffer(ReplayBuffer):
             fields = self._gather_on_device(batch_size, n_offline, flat)
         else:
             offline_inds = np.random.randint(0, self.offline_size, size=n_offline) if n_offline > 0 else None
-            arrays = {name: self._gather(name, offline_inds, flat, batch_size) for name in self._offline}
-            if env is not None:
-                for name in ("observations", "next_observations"):
-                    arrays[name] = self._normalize_obs(arrays[name], env).astype(np.float32, copy=False)
-                arrays["rewards"] = self._normalize_reward(arrays["rewards"], env).astype(np.float32, copy=False)
-            # on the host, numpy's small operations cost less than torch's
-            arrays["rewards"] = arrays["rewards"] * np.float32(self.reward_scale) + np.float32(self.reward_bias)
-            is_offline = np.zeros((batch_size, 1), dtype=bool)
-            is_offline[:n_offline] = True
-            arrays["is_offline"] = is_offline
-            fields = {name: self._tensor(array) for name, array in arrays.items()}
+            fields = self._gather_on_host(offline_inds, flat, batch_size, n_offline, env)
+        return self._samples(fields)
+
+    def _gather_on_host(
+        self,
+        offline_inds: np.ndarray | None,
+        online_flat: np.ndarray | None,
+        batch_size: int,
+        n_offline: int,
+        env: VecNormalize | None,
+    ) -> dict[str, th.Tensor]:
+        """
+        Gather a batch on the host: the offline rows ``offline_inds`` first, then the online rows ``online_flat``.
+
+        :return: the batch's fields as tensors, rewards scaled and biased, with the ``is_offline`` column
+        """
+        arrays = {name: self._gather(name, offline_inds, online_flat, batch_size) for name in self._offline}
+        if env is not None:
+            for name in ("observations", "next_observations"):
+                arrays[name] = self._normalize_obs(arrays[name], env).astype(np.float32, copy=False)
+            arrays["rewards"] = self._normalize_reward(arrays["rewards"], env).astype(np.float32, copy=False)
+        # on the host, numpy's small operations cost less than torch's
+        arrays["rewards"] = arrays["rewards"] * np.float32(self.reward_scale) + np.float32(self.reward_bias)
+        is_offline = np.zeros((batch_size, 1), dtype=bool)
+        is_offline[:n_offline] = True
+        arrays["is_offline"] = is_offline
+        return {name: self._tensor(array) for name, array in arrays.items()}
+
+    @staticmethod
+    def _samples(fields: dict[str, th.Tensor]) -> MixedReplayBufferSamples:
         return MixedReplayBufferSamples(
             fields["observations"],
             fields["actions"],
