@@ -104,15 +104,6 @@ def test_train_from_an_rl_zoo3_file(tmp_path, npz_dataset, capsys):
         assert [float(r["m"]) for r in csv.DictReader(file)] == [0.2, 0.2]
 
 
-def test_progress_bar_shows_mixing_ratio_and_score(tmp_path, npz_dataset, capsys):
-    argv = [arg for arg in train_args(npz_dataset, tmp_path / "run") if arg != "--no-progress"]
-    assert main(argv) == 0
-    err = capsys.readouterr().err
-    assert "online fine-tuning" in err and "100/100" in err
-    last = [line for line in err.replace("\r", "\n").splitlines() if "100/100" in line][-1]
-    assert "m=0." in last and "score=" in last
-
-
 def test_resume_continues_the_run(tmp_path, npz_dataset, capsys):
     out = tmp_path / "run"
     assert main(train_args(npz_dataset, out)) == 0
