@@ -130,7 +130,7 @@ def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
         "eval_episodes",
         "device",
     )
-    for key in (*keys, "checkpoint_every", "deterministic", "max_q", "pretrained"):
+    for key in (*keys, "checkpoint_every", "deterministic", "max_q"):
         value = getattr(args, key)
         if value is not None:
             overrides[key] = value
@@ -160,8 +160,10 @@ def _run_train(args: argparse.Namespace) -> int:
     _set_threads(args)
     overrides = _train_overrides(args)
     if args.resume is not None:
-        if args.config is not None or args.env is not None:
-            raise BadInput("--resume reads the run's own config.yml: give no CONFIG.yml and no --env.")
+        if args.config is not None or args.env is not None or args.out is not None:
+            raise BadInput(
+                "--resume DIR reads the run's own config.yml and writes into DIR: give no CONFIG.yml, --env or --out."
+            )
         result = train_run(overrides=overrides, resume=args.resume, force=args.force, progress_bar=not args.no_progress)
     else:
         if args.force:
@@ -219,12 +221,6 @@ def _add_demo_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", default="runs/demo", metavar="DIR", help="where the runs and the plot go")
     parser.add_argument("--maze", default="umaze", choices=["umaze", "medium", "large"])
     parser.add_argument("--dataset-steps", type=int, default=20_000, help="transitions of the generated dataset")
-    parser.add_argument(
-        "--download",
-        action="store_true",
-        default=None,
-        help="download a Minari dataset that is not in the local store (Minari's own download; default: never)",
-    )
     parser.add_argument("--offline-steps", type=int, default=2_000)
     parser.add_argument("--online-steps", type=int, default=5_000)
     parser.add_argument("--eval-every", type=int, default=1_000)

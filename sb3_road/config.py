@@ -49,7 +49,7 @@ RUN_DEFAULTS: dict[str, Any] = {
     "device": "auto",
     "eval_every": 5_000,  # environment steps between two evaluations (0: only at the end of each phase)
     "eval_episodes": 10,
-    "checkpoint_every": "auto",  # steps between two checkpoints in checkpoints/ (0: none; auto: see AUTO_CHECKPOINT)
+    "checkpoint_every": "auto",  # steps between two checkpoints (0: only the final one; auto: see AUTO_CHECKPOINT)
     "deterministic": False,  # deterministic torch algorithms and one thread (same seed: same run, resumed or not)
     "max_q": None,  # stop when |a logged Q-value statistic| exceeds this (None: no bound)
     "env_kwargs": {},

@@ -717,13 +717,6 @@ def _run(
     checkpoint = latest_checkpoint(checkpoints) if resuming else None
     if resuming:
         _check_not_running(out)
-    if checkpoint is None and resolved["pretrained"] is not None:
-        done = load_pretrained(model, resolved["pretrained"], resolved)
-        if done > resolved["offline_steps"]:
-            raise ValueError(
-                f"pretrained={resolved['pretrained']!r} did {done} offline steps, more than offline_steps="
-                f"{resolved['offline_steps']}; set offline_steps={done}."
-            )
     if checkpoint is not None:
         manifest = read_manifest(checkpoint)
         if finished_before and manifest["num_timesteps"] >= resolved["online_steps"]:
@@ -833,9 +826,7 @@ def _run(
     os.replace(partial, os.path.join(out, "model.zip"))
     if mixing_callback is not None:
         mixing_callback.save_mixing_state(os.path.join(out, "mixing_state.json"))
-    if balanced_replay is not None:
-        balanced_replay.save_state(os.path.join(out, BALANCED_REPLAY_STATE))
-    save()  # the final state, so that --resume can extend the run with its replay buffer
+    save()  # the final state (Balanced Replay's too), so that --resume can extend the run with its replay buffer
     model.logger.close()
     result.wall_time = earlier_wall_time + time.time() - start_time
     _write_yaml(
