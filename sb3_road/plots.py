@@ -173,13 +173,21 @@ def _figure(n_panels: int, width: float = 4.0, height: float = 3.2):
     return figure, list(axes.flat[:n_panels])
 
 
+def _method_colours(methods: list[str]) -> dict[str, Any]:
+    """:return: a distinct colour for each method (tab10 up to 10 methods, tab20 beyond)"""
+    import matplotlib
+
+    cmap = matplotlib.colormaps["tab10" if len(methods) <= 10 else "tab20"]
+    return {method: cmap(i % cmap.N) for i, method in enumerate(methods)}
+
+
 def _save(figure, out: str) -> None:
     import matplotlib.pyplot as plt
 
     root, extension = os.path.splitext(out)
     temporary = f"{root}.tmp{extension or '.png'}"
     figure.tight_layout()
-    figure.savefig(temporary, dpi=120)
+    figure.savefig(temporary, dpi=120, bbox_inches="tight")  # keeps a legend placed outside the axes
     plt.close(figure)
     os.replace(temporary, out)
 
@@ -229,15 +237,22 @@ def plot_curves(runs: list[Run], out: str) -> str:
         raise ValueError(f"No evaluations ({SCORE_KEY}) in the runs' progress.csv: nothing to plot.")
     tasks = sorted({row[0] for row in rows})
     figure, axes = _figure(len(tasks))
+    methods = sorted({row[1] for row in rows})
+    colours = _method_colours(methods)  # one colour per method, the same in every panel
     for axis, task in zip(axes, tasks, strict=True):
         for method in sorted({row[1] for row in rows if row[0] == task}):
             data = np.array([row[2:5] for row in rows if row[0] == task and row[1] == method], dtype=np.float64)
-            axis.plot(data[:, 0], data[:, 1], label=method)
-            axis.fill_between(data[:, 0], data[:, 1] - data[:, 2], data[:, 1] + data[:, 2], alpha=0.2)
+            axis.plot(data[:, 0], data[:, 1], label=method, color=colours[method])
+            axis.fill_between(data[:, 0], data[:, 1] - data[:, 2], data[:, 1] + data[:, 2], alpha=0.15, color=colours[method])
         axis.set_title(task)
         axis.set_xlabel("environment steps")
         axis.set_ylabel("normalized return")
-        axis.legend(fontsize="small")
+    # one legend outside the panels, so that it hides no curve
+    entries: dict[str, Any] = {}
+    for axis in axes:
+        for handle, label in zip(*axis.get_legend_handles_labels()):
+            entries.setdefault(label, handle)
+    figure.legend(list(entries.values()), list(entries), loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize="small")
     _save(figure, out)
     csv_path = csv_path_for(out)
     _write_csv(csv_path, ["task", "method", "step", "mean", "std", "n_seeds"], rows)
