@@ -40,7 +40,7 @@ def test_list(capsys):
     assert names == list(COLLECT_TASKS)
     for expected in ("pointmaze-medium-diverse", "pointmaze-large-play", "door-human", "pen-expert", "relocate-cloned"):
         assert expected in names
-    assert "halfcheetah-medium-replay" in names and "door-cloned-zero" in names
+    assert "halfcheetah-medium-replay" in names and "halfcheetah-medium" in names and "door-cloned-zero" in names
 
 
 # tasks small enough for the default run; the rest share their code paths
@@ -54,6 +54,7 @@ FAST_TASKS = [
     ("door-cloned-zero", 400),
     ("halfcheetah-random", 300),
     pytest.param("halfcheetah-medium-replay", 300, marks=pytest.mark.expensive),
+    pytest.param("halfcheetah-medium", 300, marks=pytest.mark.expensive),
 ]
 
 

@@ -202,11 +202,19 @@ def _halfcheetah(kind: str) -> Callable[..., BuiltDataset]:
         if kind == "random":
             episodes = locomotion.random_episodes(steps, seed, progress=progress)
             how = f"HalfCheetah-v5, random: uniformly random actions, seed {seed}."
-        else:
+        elif kind == "medium-replay":
             episodes, final = locomotion.sac_replay_episodes(steps, seed, progress=progress)
             how = (
                 f"HalfCheetah-v5, medium-replay-like: the whole replay buffer of a {steps}-step SAC run (SB3, 64-64 "
                 f"networks), seed {seed}; mean return of its last complete episodes {final:.1f}."
+            )
+        else:
+            # the bar counts `steps`; the SAC run and the rollouts each fill half of it
+            half = None if progress is None else (lambda n: progress(n / 2))
+            episodes, final = locomotion.sac_policy_episodes(steps, seed, progress=half)
+            how = (
+                f"HalfCheetah-v5, medium-like: {steps} steps of the final policy (actions sampled) of a {steps}-step "
+                f"SAC run (SB3, 64-64 networks), seed {seed}; mean return of the run's last episodes {final:.1f}."
             )
         spec = gym.spec(locomotion.HALFCHEETAH_ID)
         env = gym.make(locomotion.HALFCHEETAH_ID)
@@ -222,7 +230,7 @@ def _halfcheetah(kind: str) -> Callable[..., BuiltDataset]:
             "Reference scores are D4RL's halfcheetah ones.",
             env_spec=spec,
             eval_env=locomotion.HALFCHEETAH_ID,
-            algorithm_name="uniform random" if kind == "random" else "SAC (replay buffer)",
+            algorithm_name={"random": "uniform random", "medium-replay": "SAC (replay buffer)"}.get(kind, "SAC (policy)"),
         )
         env.close()
         return built
@@ -250,6 +258,7 @@ def _all_tasks() -> dict[str, CollectTask]:
         ),
         CollectTask("halfcheetah-random", _halfcheetah("random"), 100_000),
         CollectTask("halfcheetah-medium-replay", _halfcheetah("medium-replay"), 20_000),
+        CollectTask("halfcheetah-medium", _halfcheetah("medium"), 50_000),
     ]
     return {task.name: task for task in tasks}
 
