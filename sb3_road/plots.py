@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-PLOT_KINDS = ("curves", "mixing", "sensitivity", "aggregate")
+PLOT_KINDS = ("curves", "mixing", "pulls", "sensitivity", "aggregate", "fixed-average")
 STEP_KEY = "time/total_timesteps"
 SCORE_KEY = "eval/normalized_score"
 
@@ -50,7 +50,8 @@ class Run:
 
     @property
     def task(self) -> str:
-        return str(self.config.get("task") or self.config.get("env", "?"))
+        """The task's name: the config's ``task``, else the dataset (two datasets of one env are two tasks), else the env."""
+        return str(self.config.get("task") or self.config.get("dataset") or self.config.get("env", "?"))
 
     @property
     def seed(self) -> Any:
@@ -340,6 +341,60 @@ def plot_mixing(runs: list[Run], out: str) -> str:
     return csv_path
 
 
+# ---------------------------------------------------------------------------------------------- pulls
+def pull_statistics(runs: list[Run]) -> list[list[Any]]:
+    """
+    The share of the strategy's intervals spent on each arm ``m`` over the whole run, mean and standard deviation
+    over seeds: does the bandit settle on an arm, or spread its pulls like Uniform?
+
+    :param runs: the runs (those without a ``mixing_history.csv`` are left out)
+    :return: rows ``task, method, m, mean_share, std_share, n_seeds``
+    """
+    rows = []
+    for task, methods in sorted(_group(runs).items()):
+        for method, group in sorted(methods.items()):
+            histories = [run.mixing_history[1] for run in group if len(run.mixing_history[1])]
+            if not histories:
+                continue
+            arms = np.unique(np.round(np.concatenate(histories), 6))
+            shares = np.array([[np.mean(np.isclose(ratios, arm)) for arm in arms] for ratios in histories])
+            for arm, mean, std in zip(arms, shares.mean(axis=0), shares.std(axis=0), strict=True):
+                rows.append([task, method, float(arm), float(mean), float(std), len(histories)])
+    return rows
+
+
+def plot_pulls(runs: list[Run], out: str) -> str:
+    """
+    Bars of the share of pulls per arm at the end of training, one group per method.
+
+    :param runs: the runs
+    :param out: the image path
+    :return: the CSV path
+    """
+    rows = pull_statistics(runs)
+    if not rows:
+        raise ValueError("No mixing_history.csv with rows in the runs: nothing to plot (fixed-ratio runs have none).")
+    tasks = sorted({row[0] for row in rows})
+    figure, axes = _figure(len(tasks))
+    for axis, task in zip(axes, tasks, strict=True):
+        methods = sorted({row[1] for row in rows if row[0] == task})
+        width = 0.8 / len(methods)
+        for index, method in enumerate(methods):
+            data = np.array([row[2:5] for row in rows if row[0] == task and row[1] == method], dtype=np.float64)
+            positions = np.arange(len(data)) + (index - (len(methods) - 1) / 2) * width
+            axis.bar(positions, data[:, 1], width, yerr=data[:, 2], capsize=2, label=method)
+            axis.set_xticks(np.arange(len(data)), [f"{arm:g}" for arm in data[:, 0]])
+        axis.axhline(1 / max(len({row[2] for row in rows if row[0] == task}), 1), color="grey", linestyle="--", linewidth=1)
+        axis.set_title(task)
+        axis.set_xlabel("arm (mixing ratio m)")
+        axis.set_ylabel("share of pulls")
+        axis.legend(fontsize="small")
+    _save(figure, out)
+    csv_path = csv_path_for(out)
+    _write_csv(csv_path, ["task", "method", "m", "mean_share", "std_share", "n_seeds"], rows)
+    return csv_path
+
+
 # ---------------------------------------------------------------------------------------------- sensitivity
 def exploration_parameter(spec: str) -> float | None:
     """
@@ -489,6 +544,11 @@ def aggregate_statistics(runs: list[Run], reps: int = 2000, seed: int = 0) -> tu
     return rows, improvement_rows
 
 
+def _is_adaptive(method: str) -> bool:
+    """:return: whether a method name (``algo/`` prefix allowed) is a bandit strategy, one with an exploration parameter"""
+    return exploration_parameter(method.split("/", 1)[-1]) is not None
+
+
 def plot_aggregate(runs: list[Run], out: str, reps: int = 2000, seed: int = 0) -> str:
     """
     IQM and mean over tasks and seeds with 95% stratified-bootstrap intervals, and the probability of improvement
@@ -513,10 +573,15 @@ def plot_aggregate(runs: list[Run], out: str, reps: int = 2000, seed: int = 0) -
         axis.set_xlabel("normalized score")
     if improvement_rows:
         axis = axes[2]
-        for position, row in enumerate(improvement_rows):
+        # the figure shows P(adaptive > other) when there are both kinds (the CSV keeps every pair)
+        adaptive = {method for method in methods if _is_adaptive(method)}
+        drawn = [row for row in improvement_rows if row[0] in adaptive and row[1] not in adaptive]
+        for position, row in enumerate(drawn or improvement_rows):
             axis.plot([row[3], row[4]], [position, position], linewidth=6, alpha=0.5)
             axis.plot([row[2]], [position], "k|", markersize=12)
-        axis.set_yticks(range(len(improvement_rows)), [f"P({row[0]} > {row[1]})" for row in improvement_rows])
+        axis.set_yticks(
+            range(len(drawn or improvement_rows)), [f"P({row[0]} > {row[1]})" for row in drawn or improvement_rows]
+        )
         axis.axvline(0.5, color="grey", linestyle="--", linewidth=1)
         axis.set_title("probability of improvement")
     _save(figure, out)
@@ -531,7 +596,59 @@ def plot_aggregate(runs: list[Run], out: str, reps: int = 2000, seed: int = 0) -
     return csv_path
 
 
-PLOTTERS = {"curves": plot_curves, "mixing": plot_mixing, "sensitivity": plot_sensitivity, "aggregate": plot_aggregate}
+# ---------------------------------------------------------------------------------------------- fixed-average
+def fixed_average_statistics(runs: list[Run]) -> list[list[Any]]:
+    """
+    Each method's final score averaged over tasks (the paper's Figures 13/14: the average of every fixed ratio
+    against ROAD's). For each seed, the mean over tasks; then the mean and standard error over the seeds that
+    every task has.
+
+    :param runs: the runs
+    :return: rows ``method, mean, se, n_seeds, n_tasks``
+    """
+    matrices, tasks = score_matrices(runs)
+    rows = []
+    for method, matrix in sorted(matrices.items(), key=lambda item: _fixed_first(item[0])):
+        per_seed = matrix.mean(axis=1)
+        se = float(np.std(per_seed, ddof=1) / np.sqrt(len(per_seed))) if len(per_seed) > 1 else math.nan
+        rows.append([method, float(per_seed.mean()), se, matrix.shape[0], len(tasks)])
+    return rows
+
+
+def _fixed_first(method: str) -> tuple[int, str]:
+    return (0 if "fixed:" in method else 1, method)
+
+
+def plot_fixed_average(runs: list[Run], out: str) -> str:
+    """
+    Bars of each method's final score averaged over tasks, fixed ratios first.
+
+    :param runs: the runs
+    :param out: the image path
+    :return: the CSV path
+    """
+    rows = fixed_average_statistics(runs)
+    figure, axes = _figure(1, width=max(4.0, 0.6 * len(rows)))
+    axis = axes[0]
+    colours = ["tab:grey" if "fixed:" in row[0] else "tab:blue" for row in rows]
+    axis.bar(range(len(rows)), [row[1] for row in rows], yerr=[row[2] for row in rows], capsize=3, color=colours)
+    axis.set_xticks(range(len(rows)), [row[0] for row in rows], rotation=45, ha="right")
+    axis.set_ylabel(f"final normalized score, mean over {rows[0][4]} task(s)")
+    axis.set_title("fixed ratios (grey) against the others")
+    _save(figure, out)
+    csv_path = csv_path_for(out)
+    _write_csv(csv_path, ["method", "mean", "se", "n_seeds", "n_tasks"], rows)
+    return csv_path
+
+
+PLOTTERS = {
+    "curves": plot_curves,
+    "mixing": plot_mixing,
+    "pulls": plot_pulls,
+    "sensitivity": plot_sensitivity,
+    "aggregate": plot_aggregate,
+    "fixed-average": plot_fixed_average,
+}
 
 
 def plot(patterns: list[str], out: str, kind: str = "curves", reps: int = 2000) -> str:

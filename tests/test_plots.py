@@ -139,6 +139,46 @@ def test_aggregate(tmp_path):
     assert probability[("fixed:0.5", "road")] == pytest.approx(0.0)
 
 
+def test_pulls(tmp_path):
+    # seed 0 pulls 0.1 three times out of four, seed 1 half and half; 0.5 is never pulled by seed 0
+    write_run(tmp_path, "r0", seed=0, history=[(10, 0.1, 0.0), (20, 0.1, 1.0), (30, 0.1, 0.0), (40, 0.5, 1.0)])
+    write_run(tmp_path, "r1", seed=1, history=[(10, 0.1, 0.0), (20, 0.5, 1.0)])
+    write_run(tmp_path, "f", mixing="fixed:0.3", evals=[(0, 0.1)])  # no history: left out
+    rows = read_csv(plots.plot([str(tmp_path / "*")], str(tmp_path / "p.png"), kind="pulls"))
+    assert os.path.getsize(tmp_path / "p.png") > 1000
+    assert [(r["method"], float(r["m"])) for r in rows] == [("road", 0.1), ("road", 0.5)]
+    assert [float(r["mean_share"]) for r in rows] == pytest.approx([0.625, 0.375])
+    assert [float(r["std_share"]) for r in rows] == pytest.approx([0.125, 0.125])
+    assert {r["n_seeds"] for r in rows} == {"2"}
+
+
+def test_fixed_average(tmp_path):
+    # per seed, the mean over the two tasks; then mean and standard error over seeds
+    finals = {("A-v0", 0): (0.2, 0.6), ("A-v0", 1): (0.4, 0.8), ("B-v0", 0): (0.0, 1.0), ("B-v0", 1): (0.2, 0.6)}
+    for (task, seed), (fixed, road) in finals.items():
+        write_run(tmp_path, f"{task}_f{seed}", env=task, mixing="fixed:0.2", seed=seed, evals=[(10, fixed)])
+        write_run(tmp_path, f"{task}_r{seed}", env=task, seed=seed, evals=[(10, road)])
+    rows = read_csv(plots.plot([str(tmp_path)], str(tmp_path / "a.png"), kind="fixed-average"))
+    assert [r["method"] for r in rows] == ["fixed:0.2", "road"]  # fixed ratios first
+    per_seed = {"fixed:0.2": [0.1, 0.3], "road": [0.8, 0.7]}
+    for row in rows:
+        values = per_seed[row["method"]]
+        assert float(row["mean"]) == pytest.approx(np.mean(values))
+        assert float(row["se"]) == pytest.approx(np.std(values, ddof=1) / np.sqrt(2))
+        assert row["n_seeds"] == "2" and row["n_tasks"] == "2"
+
+
+def test_two_datasets_of_one_env_are_two_tasks(tmp_path):
+    for name, dataset in (("a", "sb3_road/door-cloned-v0"), ("b", "sb3_road/door-cloned-low-v0")):
+        path = write_run(tmp_path, name, env="sb3_road/door-binary-v0", evals=[(0, 0.5)])
+        with open(os.path.join(path, "config.yml")) as file:
+            config = yaml.safe_load(file)
+        with open(os.path.join(path, "config.yml"), "w") as file:
+            yaml.safe_dump({**config, "dataset": dataset}, file)
+    rows = read_csv(plots.plot([str(tmp_path)], str(tmp_path / "c.png")))
+    assert {r["task"] for r in rows} == {"sb3_road/door-cloned-v0", "sb3_road/door-cloned-low-v0"}
+
+
 def test_bad_input(tmp_path):
     with pytest.raises(ValueError, match="No run folder matches"):
         plots.plot([str(tmp_path / "nothing*")], str(tmp_path / "x.png"))
