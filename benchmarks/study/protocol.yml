@@ -27,7 +27,7 @@ presets:
     params: {}
 
 # task name -> environment id and dataset (the datasets are made here with `sb3-road collect TASK`), and optionally
-# eval_episodes
+# eval_episodes and offline_steps (in place of the preset's)
 tasks:
   pointmaze-medium-diverse: {env: sb3_road/PointMaze-Medium-Eval-v0, dataset: sb3_road/pointmaze-medium-diverse-v0}
   pointmaze-large-diverse: {env: sb3_road/PointMaze-Large-Eval-v0, dataset: sb3_road/pointmaze-large-diverse-v0}
@@ -38,6 +38,7 @@ tasks:
   # dense reward, 1000-step episodes: 5 evaluation episodes (the binary tasks need the preset's 20)
   halfcheetah-random: {env: HalfCheetah-v5, dataset: sb3_road/halfcheetah-random-v0, eval_episodes: 5}
   halfcheetah-medium-replay: {env: HalfCheetah-v5, dataset: sb3_road/halfcheetah-medium-replay-v0, eval_episodes: 5}
+  halfcheetah-medium: {env: HalfCheetah-v5, dataset: sb3_road/halfcheetah-medium-v0, eval_episodes: 5}
 
 methods:
   main: [fixed:0.0, fixed:0.1, fixed:0.2, fixed:0.3, fixed:0.4, fixed:0.5, buffer, decreasing, uniform, road, road:bonus=ucb1]
@@ -63,4 +64,4 @@ grid:
   - {tasks: [pointmaze-medium-diverse, door-cloned], backbones: [calql], methods: appendix}
   - {tasks: [pointmaze-medium-diverse, door-cloned], backbones: [calql], methods: sensitivity}
   - {tasks: [pointmaze-medium-diverse, door-cloned], backbones: [calql], methods: balanced_replay}
-  - {tasks: [halfcheetah-random, halfcheetah-medium-replay], backbones: [cql], methods: pex}
+  - {tasks: [halfcheetah-random, halfcheetah-medium-replay, halfcheetah-medium], backbones: [cql], methods: pex}

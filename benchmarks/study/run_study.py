@@ -95,10 +95,14 @@ def base_args(protocol: dict, preset: dict, task: str, backbone: str, seed: int)
         "--env", spec["env"], "--dataset", spec["dataset"], "--algo", backbone, "--seed", str(seed),
         "--eval-every", str(preset["eval_every"]), "--eval-episodes", str(spec.get("eval_episodes", preset["eval_episodes"])),
     ]  # fmt: skip
-    if preset.get("offline_steps") is not None:
-        args += ["--offline-steps", str(preset["offline_steps"])]
+    offline_steps = spec.get("offline_steps", preset.get("offline_steps"))
+    if offline_steps is not None:
+        args += ["--offline-steps", str(offline_steps)]
     for key, value in (preset.get("params") or {}).items():
         args += ["-p", f"{key}={value}"]
+    # the task's name in the run's config.yml, for `sb3-road plot` and sweeps (door-cloned and door-cloned-low
+    # share one environment)
+    args += ["-p", f"task={task}"]
     return args
 
 
