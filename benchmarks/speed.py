@@ -43,12 +43,11 @@ ROOT = HERE.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(HERE))
 
+from d3rlpy_venv import ensure_d3rlpy_venv  # noqa: E402
 from profile_step import ACT_DIM, OBS_DIM, DoorSizedEnv, synthetic_dataset  # noqa: E402
 
 from sb3_road.common import allocator  # noqa: E402
 
-VENV = HERE / ".venv-d3rlpy"
-D3RLPY_VERSION = "2.8.1"
 CONFIGS = {"256x2": [256, 256], "256x4": [256, 256, 256, 256]}
 # d3rlpy run a second time with the allocator settings sb3_road applies to itself (glibc reads them from these
 # variables at start-up), so that the table shows how much of the ratio is the allocator and how much the step
@@ -58,25 +57,6 @@ MALLOC_TUNED_ENV = {
     "MALLOC_TRIM_THRESHOLD_": str(allocator.TRIM_THRESHOLD),
     "MALLOC_TOP_PAD_": str(allocator.TOP_PAD),
 }
-
-
-# ---------------------------------------------------------------------------------------------- environment
-def venv_python() -> Path:
-    return VENV / "bin" / "python"
-
-
-def ensure_d3rlpy_venv() -> Path:
-    """Create ``benchmarks/.venv-d3rlpy`` once: torch first (the CPU wheel this project uses), then d3rlpy."""
-    marker = VENV / f".d3rlpy-{D3RLPY_VERSION}-ready"
-    if marker.exists():
-        return venv_python()
-    print(f"creating {VENV} (once) ...", flush=True)
-    subprocess.run([sys.executable, "-m", "venv", str(VENV)], check=True)
-    pip = [str(venv_python()), "-m", "pip", "install", "-q"]
-    subprocess.run([*pip, f"torch=={th.__version__.split('+')[0]}"], check=True)
-    subprocess.run([*pip, f"d3rlpy=={D3RLPY_VERSION}"], check=True)
-    marker.touch()
-    return venv_python()
 
 
 class D3rlpyWorker:
