@@ -222,7 +222,8 @@ def record_terms(algo, online, offline, picker, settings: dict[str, Any], env, l
         "policy_std": float(log_std.exp().mean()),
         "q_offline_rows": float(q[n_online:].mean()) if n_online < batch_size else None,
         "q_online_rows": float(q[:n_online].mean()) if n_online else None,
-        "gradient_steps": int(algo.grad_step),
+        # online gradient steps taken so far
+        "gradient_steps": int(algo.grad_step) - settings["offline_steps"],
         "last_episode_return": log[-1][1] if log else None,
         "last_episode_success": log[-1][2] if log else None,
     }
@@ -349,7 +350,7 @@ def worker() -> None:
             "op": "done",
             "pretrain_s": round(pretrain_s, 1),
             "online_s": round(time.time() - start, 1),
-            "gradient_steps": int(algo.grad_step),
+            "gradient_steps": int(algo.grad_step) - settings["offline_steps"],
             "evaluations": evaluations,
             "episodes": log,
             "train_calls": rows,

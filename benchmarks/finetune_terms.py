@@ -7,8 +7,10 @@ Fine-tunes a saved pre-training run (``sb3-road train ... --online-steps 0``) an
 - what the online buffer holds (rows, finished episodes) and how much of the batch it supplies;
 - the share of the online rows of a batch whose return-to-go is known (finite ``mc_returns``: their episode ended,
   so Cal-QL's bound applies to them) and the mean of those returns;
-- the entropy coefficient, the policy's mean standard deviation (before the tanh) on the batch's states;
-- the Q-values of the batch's offline rows and online rows, and the TD targets;
+- the entropy coefficient, the Lagrange multiplier of the CQL term, the policy's mean standard deviation (before the
+  tanh) on the batch's states;
+- the Q-values of the batch's offline rows and online rows;
+- the online gradient steps taken so far;
 - the return and success of each behaviour episode (the stochastic policy that collects the data);
 
 and the deterministic evaluation score every ``--eval-every`` steps. The result is a JSON file of per-call rows.
@@ -49,6 +51,7 @@ class TermRecorder(BaseCallback):
         self._return = 0.0
 
     def _on_training_start(self) -> None:
+        self._updates_at_start = int(self.model._n_updates)
         self.evaluations.append((0, self.evaluator(self.model)[0]))
 
     def _on_step(self) -> bool:
@@ -72,6 +75,7 @@ class TermRecorder(BaseCallback):
             _, log_std, _ = model.actor.get_action_dist_params(batch.observations)
             returns = batch.mc_returns.view(-1)[n_offline:]
         finite = th.isfinite(returns)
+        alpha_prime = model.log_alpha_prime.detach() if model.log_alpha_prime is not None else None
         row = {
             "step": int(model.num_timesteps),
             "online_rows": int(buffer.size()),
@@ -81,9 +85,12 @@ class TermRecorder(BaseCallback):
             "online_rows_with_return": float(finite.float().mean()) if len(returns) else None,
             "online_mean_return": float(returns[finite].mean()) if bool(finite.any()) else None,
             "ent_coef": float(th.exp(model.log_ent_coef.detach())) if model.log_ent_coef is not None else None,
+            "alpha_prime": float(th.clamp(alpha_prime.exp(), 0.0, 1e6)) if alpha_prime is not None else None,
             "policy_std": float(log_std.exp().mean()),
             "q_offline_rows": float(q[:n_offline].mean()) if n_offline else None,
             "q_online_rows": float(q[n_offline:].mean()) if n_offline < model.batch_size else None,
+            # online gradient steps taken before this call (the call's own come after it)
+            "gradient_steps": int(model._n_updates) - self._updates_at_start,
             "last_episode_return": self.episodes[-1][1] if self.episodes else None,
             "last_episode_success": self.episodes[-1][2] if self.episodes else None,
         }
