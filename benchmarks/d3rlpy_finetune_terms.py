@@ -322,12 +322,14 @@ def worker() -> None:
         primary_replay_buffer=online, secondary_replay_buffer=offline, secondary_mix_ratio=settings["offline_fraction"]
     )
     evaluations = [(0, evaluate_remote(channel, algo))]
-    rows = []
+    rows, periodic_rows = [], []
 
     def callback(algo_, epoch: int, total_step: int) -> None:
         if env.finished:
             env.finished = False
             rows.append(record_terms(algo_, online, offline, picker, settings, env, log))
+        elif settings["record_every"] and total_step % settings["record_every"] == 0:
+            periodic_rows.append(record_terms(algo_, online, offline, picker, settings, env, log))
         if total_step % settings["eval_every"] == 0:
             evaluations.append((total_step, evaluate_remote(channel, algo_)))
 
@@ -354,6 +356,7 @@ def worker() -> None:
             "evaluations": evaluations,
             "episodes": log,
             "train_calls": rows,
+            "periodic_calls": periodic_rows,
         }
     )
 
@@ -449,6 +452,7 @@ def worker_settings(config: dict[str, Any], args: argparse.Namespace, env, datas
         "n_updates": args.n_updates,
         "update_start_step": default_start if args.update_start_step is None else args.update_start_step,
         "eval_every": args.eval_every,
+        "record_every": args.record_every,
     }
 
 
@@ -491,6 +495,12 @@ def main(argv: list[str] | None = None) -> int:
         choices=("episode", "sparse"),
         default="episode",
         help="returns-to-go of failures: sb3_road's whole-episode rule (default) or d3rlpy's suffix rule",
+    )
+    parser.add_argument(
+        "--record-every",
+        type=int,
+        default=0,
+        help="also record the terms every N steps inside episodes ('periodic_calls'; 0: only at episode ends)",
     )
     parser.add_argument("--out", required=True, help="the JSON file to write")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
@@ -575,6 +585,7 @@ def main(argv: list[str] | None = None) -> int:
         "evaluations": request["evaluations"],
         "episodes": request["episodes"],
         "train_calls": request["train_calls"],
+        "periodic_calls": request["periodic_calls"],
     }
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as file:
