@@ -20,7 +20,11 @@ Run it with sb3_road's Python. It is two processes:
   pins gymnasium 1.0, which sb3_road's tasks do not run on), reads the dataset with h5py, trains d3rlpy and
   reaches the environments through a proxy ``gymnasium.Env`` that forwards ``reset``/``step`` over a pipe.
 
-So both sides see one environment implementation, and the worker's flattened dataset is checked against
+Variants: ``--no-write-at-termination`` (d3rlpy's default buffer: online rows enter at every step, updates from
+step 2), ``--update-start-step``, ``--update-interval`` / ``--n-updates``, ``--transition-picker sparse`` (d3rlpy's
+failure rule for returns-to-go), ``--record-every N`` (terms also every N steps inside episodes).
+
+Both sides see one environment implementation, and the worker's flattened dataset is checked against
 sb3_road's own reading of it (hashes of every array, and the returns-to-go of the first episodes).
 """
 
@@ -521,6 +525,8 @@ def main(argv: list[str] | None = None) -> int:
     from sb3_road.training import Evaluator
 
     th.set_num_threads(1)
+    if not os.path.isfile(os.path.join(args.pretrained, "config.yml")):
+        raise ValueError(f"'{args.pretrained}' has no config.yml: give an sb3-road run folder (sb3-road train ... -o DIR).")
     with open(os.path.join(args.pretrained, "config.yml")) as file:
         config = yaml.safe_load(file)
     overrides = {"mixing": args.mixing, "online_steps": args.online_steps}
@@ -545,7 +551,9 @@ def main(argv: list[str] | None = None) -> int:
     ready = channel.receive()
     checks = check_same_data(ready, info.dataset, model.replay_buffer)
     print(f"d3rlpy {ready['d3rlpy']}, torch {ready['torch']}; data checks: {checks}", flush=True)
-    if not checks["same_arrays"] or checks["returns_to_go_max_abs_diff"] > 1e-3:
+    # d3rlpy's own failure rule (--transition-picker sparse) gives other returns-to-go on purpose
+    same_returns = checks["returns_to_go_max_abs_diff"] <= 1e-3 or settings["transition_picker"] != "episode"
+    if not checks["same_arrays"] or not same_returns:
         process.kill()
         raise RuntimeError(f"The d3rlpy worker does not see the dataset sb3_road sees: {checks}")
 
