@@ -526,7 +526,7 @@ def main(argv: list[str] | None = None) -> int:
 
     th.set_num_threads(1)
     if not os.path.isfile(os.path.join(args.pretrained, "config.yml")):
-        raise ValueError(f"'{args.pretrained}' has no config.yml: give an sb3-road run folder (sb3-road train ... -o DIR).")
+        raise ValueError(f"'{args.pretrained}' has no config.yml: give an sb3-road run folder (sb3-road train ... --out DIR).")
     with open(os.path.join(args.pretrained, "config.yml")) as file:
         config = yaml.safe_load(file)
     overrides = {"mixing": args.mixing, "online_steps": args.online_steps}
