@@ -9,8 +9,9 @@ return-to-go is their episode's full one and its mean, the temperature, the poli
 online rows, the episode's return and success), and it evaluates the deterministic policy every ``--eval-every``
 steps. The JSON has ``finetune_terms.py``'s layout, so that ``compare_finetune_terms.py`` reads both.
 
-    python benchmarks/d3rlpy_finetune_terms.py runs/study/pretrain/pointmaze-medium-diverse/calql/s0 \
-        --online-steps 3000 --eval-every 500 --out benchmarks/results/finetune-terms-pointmaze-medium-d3rlpy.json
+    MINARI_DATASETS_PATH=/work/data/minari python benchmarks/d3rlpy_finetune_terms.py \
+        /work/runs/study/pretrain/pointmaze-medium-diverse/calql/s0 --online-steps 3000 --mixing fixed:0.5 \
+        --eval-every 500 --out benchmarks/results/finetune-terms-pointmaze-medium-d3rlpy.json
 
 Run it with sb3_road's Python. It is two processes:
 
@@ -41,7 +42,6 @@ from typing import Any
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
 #: episodes whose returns-to-go the two sides compare before training
 CHECKED_EPISODES = 3
 
