@@ -30,7 +30,8 @@ presets:
 # eval_episodes and offline_steps (in place of the preset's)
 tasks:
   pointmaze-medium-diverse: {env: sb3_road/PointMaze-Medium-Eval-v0, dataset: sb3_road/pointmaze-medium-diverse-v0}
-  pointmaze-large-diverse: {env: sb3_road/PointMaze-Large-Eval-v0, dataset: sb3_road/pointmaze-large-diverse-v0}
+  # 5,000 offline steps leave seed 0 at 0.00 (7,000: 0.00), 10,000 give 0.95 and 20,000 1.00: 10,000 it is
+  pointmaze-large-diverse: {env: sb3_road/PointMaze-Large-Eval-v0, dataset: sb3_road/pointmaze-large-diverse-v0, offline_steps: 10000}
   door-cloned: {env: sb3_road/door-binary-v0, dataset: sb3_road/door-cloned-v0}
   relocate-cloned: {env: sb3_road/relocate-binary-v0, dataset: sb3_road/relocate-cloned-v0}
   pen-cloned: {env: sb3_road/pen-binary-v0, dataset: sb3_road/pen-cloned-v0}
