@@ -492,8 +492,9 @@ def score_matrices(runs: list[Run]) -> tuple[dict[str, np.ndarray], list[str]]:
 
 def aggregate_statistics(runs: list[Run], reps: int = 2000, seed: int = 0) -> tuple[list[list[Any]], list[list[Any]]]:
     """
-    IQM and mean with 95% stratified-bootstrap intervals per method, and the probability of improvement of each
-    method over each other one, computed with rliable.
+    IQM and mean with 95% stratified-bootstrap intervals per method, and the probability of improvement, computed
+    with rliable: of each bandit strategy (a spec with an exploration parameter ``c``) over each other method when
+    the runs hold both kinds, else of each method over each other one.
 
     :param runs: the runs
     :param reps: bootstrap repetitions
@@ -529,7 +530,11 @@ def aggregate_statistics(runs: list[Run], reps: int = 2000, seed: int = 0) -> tu
                 ]
             )
     improvement_rows = []
-    pairs = {f"{x},{y}": (matrices[x], matrices[y]) for x in sorted(matrices) for y in sorted(matrices) if x != y}
+    # P(bandit > other) when the runs hold both kinds (what the paper's claim needs; all pairs grow like n^2 and
+    # each is a bootstrap), else every ordered pair
+    adaptive = {method for method in matrices if _is_adaptive(method)}
+    wanted = (lambda x, y: x in adaptive and y not in adaptive) if 0 < len(adaptive) < len(matrices) else (lambda x, y: x != y)
+    pairs = {f"{x},{y}": (matrices[x], matrices[y]) for x in sorted(matrices) for y in sorted(matrices) if wanted(x, y)}
     if pairs:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", FutureWarning)
@@ -573,15 +578,10 @@ def plot_aggregate(runs: list[Run], out: str, reps: int = 2000, seed: int = 0) -
         axis.set_xlabel("normalized score")
     if improvement_rows:
         axis = axes[2]
-        # the figure shows P(adaptive > other) when there are both kinds (the CSV keeps every pair)
-        adaptive = {method for method in methods if _is_adaptive(method)}
-        drawn = [row for row in improvement_rows if row[0] in adaptive and row[1] not in adaptive]
-        for position, row in enumerate(drawn or improvement_rows):
+        for position, row in enumerate(improvement_rows):
             axis.plot([row[3], row[4]], [position, position], linewidth=6, alpha=0.5)
             axis.plot([row[2]], [position], "k|", markersize=12)
-        axis.set_yticks(
-            range(len(drawn or improvement_rows)), [f"P({row[0]} > {row[1]})" for row in drawn or improvement_rows]
-        )
+        axis.set_yticks(range(len(improvement_rows)), [f"P({row[0]} > {row[1]})" for row in improvement_rows])
         axis.axvline(0.5, color="grey", linestyle="--", linewidth=1)
         axis.set_title("probability of improvement")
     _save(figure, out)

@@ -135,8 +135,19 @@ def test_aggregate(tmp_path):
         assert row["n_seeds"] == "5" and row["n_tasks"] == "2"
     improvement = read_csv(str(tmp_path / "agg_improvement.csv"))
     probability = {(r["method_x"], r["method_y"]): float(r["probability"]) for r in improvement}
-    assert probability[("road", "fixed:0.5")] == pytest.approx(1.0)
-    assert probability[("fixed:0.5", "road")] == pytest.approx(0.0)
+    # only P(bandit > other) when both kinds are there
+    assert probability == {("road", "fixed:0.5"): pytest.approx(1.0)}
+
+
+def test_aggregate_pairs_without_bandits(tmp_path):
+    import_or_fail_in_ci("rliable")
+    for seed in range(3):
+        write_run(tmp_path, f"a{seed}", mixing="fixed:0.1", seed=seed, evals=[(10, 0.9)])
+        write_run(tmp_path, f"b{seed}", mixing="fixed:0.5", seed=seed, evals=[(10, 0.1)])
+    plots.plot([str(tmp_path)], str(tmp_path / "agg.png"), kind="aggregate", reps=100)
+    improvement = read_csv(str(tmp_path / "agg_improvement.csv"))
+    probability = {(r["method_x"], r["method_y"]): float(r["probability"]) for r in improvement}
+    assert probability == {("fixed:0.1", "fixed:0.5"): pytest.approx(1.0), ("fixed:0.5", "fixed:0.1"): pytest.approx(0.0)}
 
 
 def test_pulls(tmp_path):

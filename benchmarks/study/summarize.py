@@ -79,6 +79,10 @@ def mean_se(values: list[float]) -> tuple[float, float]:
     return float(np.mean(values)), se
 
 
+#: the rows marked against the best fixed ratio: ROAD and its appendix variants
+BANDITS = ("road", "discounted-ucb", "sliding-window-ucb", "delayed-ucb")
+
+
 def tables(rows: list[dict]) -> str:
     lines = []
     for task, backbone in sorted({(r["task"], r["backbone"]) for r in rows}):
@@ -104,7 +108,7 @@ def tables(rows: list[dict]) -> str:
             mark = ""
             if method == best:
                 mark = "**best fixed**"
-            elif best is not None and method.startswith("road"):
+            elif best is not None and method.startswith(BANDITS):
                 enough = s["n"] > 1 and stats[best]["n"] > 1
                 mark = _compare(s["final_score"], stats[best]["final_score"]) if enough else "n/a (one seed)"
             cells = [_fmt(*s[key]) for key in METRICS]
