@@ -332,3 +332,18 @@ def test_low_quality_variants():
     assert all(len(e.observations) == len(e) + 1 for e in zero)
     with pytest.raises(ValueError, match="Unknown low-quality mode"):
         low_quality(episodes, "median")
+
+
+def test_halfcheetah_medium_and_medium_replay_share_one_sac_run():
+    # `halfcheetah-medium` and `-medium-replay` of one size and seed claim to be the policy and the buffer of the
+    # same SAC run: that needs the run to be reproducible from its seed
+    import torch
+
+    from sb3_road.datasets.locomotion import train_sac
+
+    first, second, other = train_sac(200, seed=3), train_sac(200, seed=3), train_sac(200, seed=4)
+    np.testing.assert_array_equal(first.replay_buffer.observations, second.replay_buffer.observations)
+    np.testing.assert_array_equal(first.replay_buffer.actions, second.replay_buffer.actions)
+    for a, b in zip(first.policy.parameters(), second.policy.parameters(), strict=True):
+        assert torch.equal(a, b)
+    assert not np.array_equal(first.replay_buffer.actions, other.replay_buffer.actions)
