@@ -1,5 +1,6 @@
 import csv
 import os
+import warnings
 
 import numpy as np
 import pytest
@@ -253,6 +254,27 @@ def test_a_run_rescores_the_batches_and_logs_the_offline_fraction(tmp_path, poin
         rows = [row for row in csv.DictReader(file) if row.get("br/offline_fraction")]
     assert rows and all(0.0 <= float(row["br/offline_fraction"]) <= 1.0 for row in rows)
     assert {"br/weight_loss", "br/w_offline", "br/w_online", "br/online_priority_share"} <= set(rows[0])
+
+
+def test_a_dead_density_ratio_network_is_reported(tmp_path, point_dataset):
+    # w = ReLU(last layer): with a very negative bias the output and its gradient are 0 everywhere, for good
+    for dead in (False, True):
+        model = _model(point_dataset, train_freq=(20, "step"), gradient_steps=20)
+        model.pretrain(2)
+        callback = BalancedReplayCallback(batch_size=32, net_arch=(16, 16))
+        model.learn(1, callback=callback)  # builds the estimator
+        model.set_logger(configure(str(tmp_path / str(dead)), ["csv"]))
+        if dead:
+            with th.no_grad():
+                callback.estimator.net[-2].bias.fill_(-1e6)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            model.learn(40, callback=callback, log_interval=1, reset_num_timesteps=False)
+        messages = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+        assert len([m for m in messages if "density-ratio network outputs w = 0" in m]) == (1 if dead else 0)
+        with open(tmp_path / str(dead) / "progress.csv", newline="") as file:
+            flags = [float(row["br/dead_estimator"]) for row in csv.DictReader(file) if row.get("br/dead_estimator")]
+        assert flags and (all(flag == 1.0 for flag in flags) if dead else all(flag < 1.0 for flag in flags))
 
 
 def test_the_callback_and_the_mixing_callback_check_their_buffers(point_dataset):

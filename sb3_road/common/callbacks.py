@@ -10,6 +10,7 @@ off-policy ``collect_rollouts`` that is before the episode's ``dump_logs`` and b
 
 import json
 import os
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -298,7 +299,9 @@ class BalancedReplayCallback(BaseCallback):
 
     Logged (averaged between two log dumps): ``br/offline_fraction`` (the offline share of the drawn batches, to set
     beside ROAD's ``road/mixing_ratio``), ``br/weight_loss``, ``br/w_offline``, ``br/w_online`` and
-    ``br/online_priority_share`` (the probability that a draw is online).
+    ``br/online_priority_share`` (the probability that a draw is online) and ``br/dead_estimator`` (the share of
+    updates on which the network gave ``w = 0`` to every sample: its final ReLU is dead and cannot recover; a
+    ``RuntimeWarning`` says so the first time).
 
     :param temperature: ``T`` of the priorities (paper: 5)
     :param learning_rate: the network's learning rate (paper: 3e-4)
@@ -326,6 +329,7 @@ class BalancedReplayCallback(BaseCallback):
         self.net_arch = tuple(int(width) for width in net_arch)
         self.estimator: DensityRatioEstimator | None = None
         self._pending_state: dict[str, Any] | None = None
+        self._warned_dead = False
 
     def _init_callback(self) -> None:
         buffer = getattr(self.model, "replay_buffer", None)
@@ -369,6 +373,18 @@ class BalancedReplayCallback(BaseCallback):
             self.logger.record_mean("br/weight_loss", stats["loss"])
             self.logger.record_mean("br/w_offline", stats["w_offline"])
             self.logger.record_mean("br/w_online", stats["w_online"])
+            if stats["w_offline"] == 0.0 and stats["w_online"] == 0.0 and not self._warned_dead:
+                self._warned_dead = True
+                warnings.warn(
+                    f"Balanced Replay's density-ratio network outputs w = 0 on every sample (step {self.num_timesteps}): "
+                    "its last ReLU is dead, so its gradient is 0 and it cannot recover. From now on every scored "
+                    "transition gets the lowest priority (1e-3), and the batches come almost only from the offline data "
+                    "and the online transitions not scored yet. The study saw this in 2 of 5 seeds on PointMaze medium "
+                    "(docs/balanced_replay_pex.md). Try another seed, or a lower `learning_rate` of the network.",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+            self.logger.record_mean("br/dead_estimator", float(stats["w_offline"] == 0.0 and stats["w_online"] == 0.0))
         self.logger.record("br/online_priority_share", self._buffer.online_share_of_priorities())
 
     # --- state ---------------------------------------------------------------------------------------------------
