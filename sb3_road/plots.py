@@ -50,8 +50,17 @@ class Run:
 
     @property
     def task(self) -> str:
-        """The task's name: the config's ``task``, else the dataset (two datasets of one env are two tasks), else the env."""
-        return str(self.config.get("task") or self.config.get("dataset") or self.config.get("env", "?"))
+        """
+        The task's name: the config's ``task``; else the dataset when it is a Minari id (two datasets of one env are
+        two tasks; a file path is not a name, it differs from machine to machine); else the env.
+        """
+        if self.config.get("task"):
+            return str(self.config["task"])
+        dataset = str(self.config.get("dataset") or "")
+        is_path = dataset.endswith((".npz", ".hdf5")) or os.path.isabs(dataset) or dataset.startswith(".")
+        if dataset and not is_path and not os.path.exists(dataset):
+            return dataset
+        return str(self.config.get("env", "?"))
 
     @property
     def seed(self) -> Any:

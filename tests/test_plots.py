@@ -188,6 +188,13 @@ def test_two_datasets_of_one_env_are_two_tasks(tmp_path):
             yaml.safe_dump({**config, "dataset": dataset}, file)
     rows = read_csv(plots.plot([str(tmp_path)], str(tmp_path / "c.png")))
     assert {r["task"] for r in rows} == {"sb3_road/door-cloned-v0", "sb3_road/door-cloned-low-v0"}
+    # a dataset given as a file is not a task name: the env is
+    path = write_run(tmp_path, "c", env="Other-v0", evals=[(0, 0.5)])
+    with open(os.path.join(path, "config.yml")) as file:
+        config = yaml.safe_load(file)
+    with open(os.path.join(path, "config.yml"), "w") as file:
+        yaml.safe_dump({**config, "dataset": str(tmp_path / "data.npz")}, file)
+    assert plots.load_run(path).task == "Other-v0"
 
 
 def test_bad_input(tmp_path):
