@@ -1,4 +1,7 @@
-# The study's CPU grid (issue 10): Cal-QL on the six local tasks, the paper's baselines, ROAD as printed (`road`)
+# A sweep form of the study's main block (issue 10). The study's committed results (benchmarks/study/) come from
+# benchmarks/study/run_study.py with protocol.yml's `cpu` preset instead: that one pre-trains each (task, seed) once
+# and fine-tunes every method from it, and sets its own steps and networks; this grid pre-trains in every trial.
+# Cal-QL on the six local tasks, the paper's baselines, ROAD as printed (`road`)
 # and ROAD with UCB1's logarithmic bonus (`road:bonus=ucb1`), 5 seeds: 6 x 11 x 5 = 330 runs.
 # The step counts and network sizes are zoo_configs/calql-cpu.yml's; the study's protocol sets its own in `params`.
 # The datasets are made here first:
