@@ -271,6 +271,26 @@ def _restricted_eval(text: str, key: str) -> Any:
         raise ValueError(f"Cannot evaluate {key}={text!r}: {error}") from error
 
 
+def read_yaml_file(path: str | os.PathLike, kind: str) -> Any:
+    """
+    :param path: a YAML file
+    :param kind: what the file is, for the errors (``"Config file"``, ``"Grid file"``)
+    :return: its content
+    :raises ValueError: when the file does not exist or does not parse, naming the line and column
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"{kind} {path!r} does not exist.")
+    try:
+        with open(path) as file:
+            return yaml.safe_load(file)
+    except yaml.YAMLError as error:
+        first_line = str(error).splitlines()[0] if str(error) else type(error).__name__
+        mark = getattr(error, "problem_mark", None)
+        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
+        raise ValueError(f"{kind} {path!r} does not parse as YAML{where}: {first_line}") from error
+
+
 def load_config_file(path: str | os.PathLike, env_id: str | None = None) -> dict[str, Any]:
     """
     Read a YAML run configuration. Two layouts are accepted:
@@ -285,16 +305,7 @@ def load_config_file(path: str | os.PathLike, env_id: str | None = None) -> dict
     :return: a flat configuration (not yet resolved)
     """
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise ValueError(f"Config file {path!r} does not exist.")
-    try:
-        with open(path) as file:
-            content = yaml.safe_load(file)
-    except yaml.YAMLError as error:
-        first_line = str(error).splitlines()[0] if str(error) else type(error).__name__
-        mark = getattr(error, "problem_mark", None)
-        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
-        raise ValueError(f"Config file {path!r} does not parse as YAML{where}: {first_line}") from error
+    content = read_yaml_file(path, "Config file")
     if content is None:
         content = {}
     if not isinstance(content, dict):

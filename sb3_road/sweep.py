@@ -49,6 +49,7 @@ from sb3_road.config import (
     load_dataset,
     make_env_factory,
     mixing_from_spec,
+    read_yaml_file,
     resolve_config,
 )
 
@@ -199,13 +200,7 @@ def load_grid(path: str | os.PathLike) -> Grid:
     :raises ValueError: on a file that does not parse, an unknown key or axis, or an empty grid
     """
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise ValueError(f"Grid file {path!r} does not exist.")
-    try:
-        with open(path) as file:
-            content = yaml.safe_load(file)
-    except yaml.YAMLError as error:
-        raise ValueError(f"Grid file {path!r} does not parse as YAML: {str(error).splitlines()[0]}") from error
+    content = read_yaml_file(path, "Grid file")
     if not isinstance(content, dict):
         raise ValueError(f"Grid file {path!r} must be a mapping with 'base' and 'axes' (see docs/cli.md).")
     for key in content:
