@@ -50,6 +50,15 @@ def make_point_dataset(n_episodes: int = 20, seed: int = 0, action_high: float =
             obs = next_obs
             if terminated or truncated:
                 break
+    return dataset_from_columns(columns, ref_min_score=0.0, ref_max_score=1.0)
+
+
+def dataset_from_columns(columns: dict[str, list], **kwargs) -> OfflineDataset:
+    """
+    :param columns: lists of ``obs, act, rew, next, term, trunc`` per transition
+    :param kwargs: further arguments of ``OfflineDataset.from_arrays`` (reference scores)
+    :return: the dataset
+    """
     return OfflineDataset.from_arrays(
         observations=np.array(columns["obs"]),
         actions=np.array(columns["act"], dtype=np.float32),
@@ -57,8 +66,7 @@ def make_point_dataset(n_episodes: int = 20, seed: int = 0, action_high: float =
         terminals=np.array(columns["term"]),
         timeouts=np.array(columns["trunc"]),
         next_observations=np.array(columns["next"]),
-        ref_min_score=0.0,
-        ref_max_score=1.0,
+        **kwargs,
     )
 
 

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch as th
 import yaml
-from tests.conftest import POINT_ENV_ID, PointEnv, import_or_fail_in_ci, make_point_dataset
+from tests.conftest import POINT_ENV_ID, PointEnv, dataset_from_columns, import_or_fail_in_ci, make_point_dataset
 
-from sb3_road import CalQL, OfflineDataset
+from sb3_road import CalQL
 from sb3_road.cli import main
 
 th.set_num_threads(1)
@@ -248,14 +248,7 @@ def _pendulum_dataset(path: str) -> str:
         for key, value in zip(columns, (obs, action, reward, next_obs, terminated, truncated)):
             columns[key].append(value)
         obs = env.reset()[0] if terminated or truncated else next_obs
-    OfflineDataset.from_arrays(
-        observations=np.array(columns["obs"]),
-        actions=np.array(columns["act"], dtype=np.float32),
-        rewards=np.array(columns["rew"]),
-        terminals=np.array(columns["term"]),
-        timeouts=np.array(columns["trunc"]),
-        next_observations=np.array(columns["next"]),
-    ).to_npz(path)
+    dataset_from_columns(columns).to_npz(path)
     return path
 
 

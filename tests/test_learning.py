@@ -14,7 +14,7 @@ import torch as th
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_road import CalQL, OfflineDataset
-from tests.conftest import PointEnv
+from tests.conftest import PointEnv, dataset_from_columns
 
 #: share of the stochastic policy's episodes that the fine-tuned policy may lose against the pre-trained one
 FINE_TUNING_MARGIN = 0.3
@@ -40,16 +40,7 @@ def two_goal_dataset(n_episodes: int = 20, seed: int = 0) -> OfflineDataset:
             obs = next_obs
             if terminated or truncated:
                 break
-    return OfflineDataset.from_arrays(
-        observations=np.array(columns["obs"]),
-        actions=np.array(columns["act"]),
-        rewards=np.array(columns["rew"]),
-        terminals=np.array(columns["term"]),
-        timeouts=np.array(columns["trunc"]),
-        next_observations=np.array(columns["next"]),
-        ref_min_score=0.0,
-        ref_max_score=1.0,
-    )
+    return dataset_from_columns(columns, ref_min_score=0.0, ref_max_score=1.0)
 
 
 def _success(model: CalQL, seed: int) -> tuple[float, float]:
