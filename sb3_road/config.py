@@ -49,6 +49,7 @@ RUN_DEFAULTS: dict[str, Any] = {
     "device": "auto",
     "eval_every": 5_000,  # environment steps between two evaluations (0: only at the end of each phase)
     "eval_episodes": 10,
+    "eval_envs": "auto",  # environment copies that run an evaluation's episodes side by side (auto: up to 20)
     "checkpoint_every": "auto",  # steps between two checkpoints (0: only the final one; auto: see AUTO_CHECKPOINT)
     "deterministic": False,  # deterministic torch algorithms and one thread (same seed: same run, resumed or not)
     "max_q": None,  # stop when |a logged Q-value statistic| exceeds this (None: no bound)
@@ -409,6 +410,16 @@ def normalize_config(config: dict[str, Any]) -> dict[str, Any]:
         config[key] = int(value)
     if config["eval_episodes"] < 1:
         raise ValueError(f"'eval_episodes' must be at least 1, got {config['eval_episodes']}.")
+    eval_envs = config["eval_envs"]
+    if eval_envs != "auto":
+        if isinstance(eval_envs, float) and eval_envs.is_integer():
+            eval_envs = int(eval_envs)
+        if not isinstance(eval_envs, (int, np.integer)) or isinstance(eval_envs, bool) or not 1 <= eval_envs <= config["eval_episodes"]:
+            raise ValueError(
+                f"'eval_envs' must be auto or a whole number from 1 to eval_episodes ({config['eval_episodes']}), "
+                f"got {config['eval_envs']!r}."
+            )
+        config["eval_envs"] = int(eval_envs)
     if config["algo"] not in OFFLINE_ALGORITHMS and config["offline_steps"] > 0:
         raise ValueError(
             f"offline_steps={config['offline_steps']} needs an offline algorithm ({', '.join(OFFLINE_ALGORITHMS)}); "

@@ -65,7 +65,11 @@ RUNNING = "RUNNING"
 #: The folder of the run's checkpoints.
 CHECKPOINTS = "checkpoints"
 #: Keys a resumed run may change without ``force``.
-RESUMABLE_KEYS = ("online_steps", "eval_every", "eval_episodes", "checkpoint_every", "device")
+RESUMABLE_KEYS = ("online_steps", "eval_every", "eval_episodes", "eval_envs", "checkpoint_every", "device")
+#: The most environment copies an evaluation runs side by side (``eval_envs: auto``).
+MAX_EVAL_ENVS = 20
+#: Mixed into the evaluation seeds, so that they differ from the training environment's seed sequence.
+EVAL_SEED_KEY = 10_000
 #: Balanced Replay's density-ratio network and its optimizer (at the end of a run, and in each checkpoint)
 BALANCED_REPLAY_STATE = "balanced_replay.pt"
 
@@ -120,19 +124,32 @@ class Evaluator:
     Evaluate a policy and turn the returns into the paper's normalized score (Appendix C.1): success rate for the
     goal-reaching tasks, fraction of sub-tasks for kitchen, ``(R - ref_min) / (ref_max - ref_min)`` otherwise.
 
+    The episodes run side by side in ``n_envs`` copies of the environment (one batched policy call per step), and the
+    copies are seeded at each evaluation from the run's seed and the step (:meth:`episode_seed`): every method of one
+    seed meets the same start states at the same step, and a resumed run evaluates exactly as an uninterrupted one.
+
     :param info: what ``build_model`` returned (environment factory, dataset, env id)
     :param n_episodes: episodes per evaluation
-    :param seed: seed of the evaluation environment
+    :param seed: the run's seed
+    :param n_envs: environment copies (``None``: ``min(n_episodes, MAX_EVAL_ENVS)``); they share the episodes
     """
 
-    def __init__(self, info: BuildInfo, n_episodes: int, seed: int) -> None:
+    def __init__(self, info: BuildInfo, n_episodes: int, seed: int, n_envs: int | None = None) -> None:
         from stable_baselines3.common.monitor import Monitor
+        from stable_baselines3.common.vec_env import DummyVecEnv
 
+        n_envs = min(n_episodes, MAX_EVAL_ENVS) if n_envs is None else n_envs
+        if not 1 <= n_envs <= n_episodes:
+            raise ValueError(f"eval_envs must be between 1 and eval_episodes ({n_episodes}), got {n_envs}.")
         self.env_id = info.config["env"]
         self.dataset = info.dataset
         self.n_episodes = n_episodes
-        self.env = ResumableEnv(Monitor(info.make_env()))
-        self.env.reset(seed=seed + 10_000)
+        self.seed = seed
+        self.env = DummyVecEnv([lambda: Monitor(info.make_env()) for _ in range(n_envs)])
+
+    def episode_seed(self, step: int) -> int:
+        """:return: the seed of the first environment copy at an evaluation at ``step`` (copy ``i`` gets ``+ i``)"""
+        return int(np.random.SeedSequence([self.seed, EVAL_SEED_KEY, step]).generate_state(1)[0])
 
     def normalized_score(self, returns: list[float], successes: list[bool | None]) -> float:
         flags = None if any(flag is None for flag in successes) else [bool(flag) for flag in successes]
@@ -149,10 +166,15 @@ class Evaluator:
                 return math.nan
         return float(np.mean(self.dataset.normalized_score(np.asarray(returns))))
 
-    def __call__(self, model: Any) -> tuple[float, float, float | None]:
-        """:return: ``(normalized score, mean return, success rate or None)``"""
+    def __call__(self, model: Any, step: int | None = None) -> tuple[float, float, float | None]:
+        """
+        :param model: the policy's algorithm
+        :param step: the step of this evaluation (``None``: ``model.num_timesteps``), which seeds its episodes
+        :return: ``(normalized score, mean return, success rate or None)``
+        """
         from stable_baselines3.common.evaluation import evaluate_policy
 
+        self.env.seed(self.episode_seed(int(model.num_timesteps) if step is None else step))
         successes: list[bool | None] = []
 
         def record(local_vars: dict[str, Any], _globals: dict[str, Any]) -> None:
@@ -761,12 +783,13 @@ def _run(
     model.set_logger(_make_logger(out, resolved.get("max_q")))
 
     result = RunResult(out=os.path.abspath(out), config=resolved, dataset_size=len(info.dataset))
-    evaluator = Evaluator(info, resolved["eval_episodes"], resolved["seed"])
+    eval_envs = resolved.get("eval_envs", "auto")
+    evaluator = Evaluator(info, resolved["eval_episodes"], resolved["seed"], None if eval_envs == "auto" else eval_envs)
     # wall_time: seconds of the earlier processes of this run, up to their last checkpoint
     run_state: dict[str, Any] = {"start_evaluated": False, "last_eval_step": -1, "last_checkpoint_step": 0, "wall_time": 0.0}
     if checkpoint is not None:
         try:
-            restored = load_checkpoint(checkpoint, model, mixing_callback, [evaluator.env], dataset_hash)
+            restored = load_checkpoint(checkpoint, model, mixing_callback, (), dataset_hash)
         except (RuntimeError, KeyError) as error:  # e.g. other network sizes after --force
             raise CheckpointError(
                 f"The checkpoint {checkpoint} does not fit the model of this configuration: {_first_line(error)}"
@@ -786,7 +809,7 @@ def _run(
         if balanced_replay is not None:  # copied into the checkpoint with the logs
             balanced_replay.save_state(os.path.join(out, BALANCED_REPLAY_STATE))
         return _save_run_checkpoint(
-            out, model, mixing_callback, evaluator, result, run_state, monitor, dataset_hash, on_checkpoint
+            out, model, mixing_callback, result, run_state, monitor, dataset_hash, on_checkpoint
         )
 
     try:
@@ -873,7 +896,6 @@ def _save_run_checkpoint(
     out: str,
     model: Any,
     mixing_callback: Any,
-    evaluator: "Evaluator",
     result: RunResult,
     run_state: dict[str, Any],
     monitor: "EvalAndProgressCallback",
@@ -899,7 +921,7 @@ def _save_run_checkpoint(
         last_checkpoint_step=int(model.num_timesteps),
     )
     try:
-        _write_checkpoint(path, model, mixing_callback, evaluator, run_state, out, dataset_hash)
+        _write_checkpoint(path, model, mixing_callback, run_state, out, dataset_hash)
     except OSError as error:  # the disk filled up after all, or the folder went away: the older checkpoint stays
         last = latest_checkpoint(folder)
         raise TrainingStopped(
@@ -915,7 +937,6 @@ def _write_checkpoint(
     path: str,
     model: Any,
     mixing_callback: Any,
-    evaluator: "Evaluator",
     run_state: dict[str, Any],
     out: str,
     dataset_hash: str | None,
@@ -924,7 +945,6 @@ def _write_checkpoint(
         path,
         model,
         mixing_callback,
-        eval_envs=[evaluator.env],
         run_state=run_state,
         files={
             name: os.path.join(out, name)
