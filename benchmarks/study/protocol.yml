@@ -61,8 +61,8 @@ methods:
 # the grid: each block is tasks x backbones x methods x seeds
 grid:
   - {tasks: [pointmaze-medium-diverse, pointmaze-large-diverse, door-cloned, relocate-cloned, pen-cloned, door-cloned-low], backbones: [calql], methods: main}
-  - {tasks: [pointmaze-medium-diverse, door-cloned], backbones: [cql], methods: main}
-  - {tasks: [pointmaze-medium-diverse, door-cloned], backbones: [calql], methods: appendix}
-  - {tasks: [pointmaze-medium-diverse, door-cloned], backbones: [calql], methods: sensitivity}
+  - {tasks: [pointmaze-medium-diverse, pointmaze-large-diverse, door-cloned], backbones: [cql], methods: main}
+  - {tasks: [pointmaze-medium-diverse, pointmaze-large-diverse, door-cloned], backbones: [calql], methods: appendix}
+  - {tasks: [pointmaze-medium-diverse, pointmaze-large-diverse, door-cloned], backbones: [calql], methods: sensitivity}
   - {tasks: [pointmaze-medium-diverse, door-cloned], backbones: [calql], methods: balanced_replay}
   - {tasks: [halfcheetah-random, halfcheetah-medium-replay, halfcheetah-medium], backbones: [cql], methods: pex}
