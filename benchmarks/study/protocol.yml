@@ -32,6 +32,8 @@ tasks:
   pointmaze-medium-diverse: {env: sb3_road/PointMaze-Medium-Eval-v0, dataset: sb3_road/pointmaze-medium-diverse-v0}
   # 5,000 offline steps leave seed 0 at 0.00 (7,000: 0.00), 10,000 give 0.95 and 20,000 1.00. From 7,000, one pilot fine-tuning (fixed:0.5) went 0.00, 0.45, 1.00, 1.00, 0.25, 0.55 over 5,000 online steps: room to improve, so 7,000
   pointmaze-large-diverse: {env: sb3_road/PointMaze-Large-Eval-v0, dataset: sb3_road/pointmaze-large-diverse-v0, offline_steps: 7000}
+  # the AntMaze-play stand-in: its goals are never the evaluation goal, so online exploration must find it
+  pointmaze-medium-play: {env: sb3_road/PointMaze-Medium-Eval-v0, dataset: sb3_road/pointmaze-medium-play-v0}
   door-cloned: {env: sb3_road/door-binary-v0, dataset: sb3_road/door-cloned-v0}
   relocate-cloned: {env: sb3_road/relocate-binary-v0, dataset: sb3_road/relocate-cloned-v0}
   pen-cloned: {env: sb3_road/pen-binary-v0, dataset: sb3_road/pen-cloned-v0}
@@ -60,7 +62,7 @@ methods:
 
 # the grid: each block is tasks x backbones x methods x seeds
 grid:
-  - {tasks: [pointmaze-medium-diverse, pointmaze-large-diverse, door-cloned, relocate-cloned, pen-cloned, door-cloned-low], backbones: [calql], methods: main}
+  - {tasks: [pointmaze-medium-diverse, pointmaze-large-diverse, pointmaze-medium-play, door-cloned, relocate-cloned, pen-cloned, door-cloned-low], backbones: [calql], methods: main}
   - {tasks: [pointmaze-medium-diverse, pointmaze-large-diverse, door-cloned], backbones: [cql], methods: main}
   - {tasks: [pointmaze-medium-diverse, pointmaze-large-diverse, door-cloned], backbones: [calql], methods: appendix}
   - {tasks: [pointmaze-medium-diverse, pointmaze-large-diverse, door-cloned], backbones: [calql], methods: sensitivity}
