@@ -49,7 +49,9 @@ def measure(env_id: str, dataset: str, episodes: int, repeats: int) -> dict:
         start = time.perf_counter()
         _, lengths = evaluate_policy(model, single, n_eval_episodes=episodes, deterministic=True, return_episode_rewards=True)
         single_s = time.perf_counter() - start
-        rows.append({"evaluator_s": batched_s, "single_env_s": single_s, "speedup": single_s / batched_s, "steps": sum(lengths)})
+        rows.append(
+            {"evaluator_s": batched_s, "single_env_s": single_s, "speedup": single_s / batched_s, "steps": sum(lengths)}
+        )
     batched.close()
     single.close()
     return {
@@ -91,7 +93,11 @@ def main() -> None:
             f"median speed-up {result['median_speedup']:.2f}x"
         )
     if args.json:
-        meta = {"python": platform.python_version(), "torch": th.__version__, "cpu": platform.processor() or platform.machine()}
+        meta = {
+            "python": platform.python_version(),
+            "torch": th.__version__,
+            "cpu": platform.processor() or platform.machine(),
+        }
         with open(args.json, "w") as file:
             json.dump({"meta": meta, "results": results}, file, indent=2)
 

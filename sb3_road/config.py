@@ -414,7 +414,11 @@ def normalize_config(config: dict[str, Any]) -> dict[str, Any]:
     if eval_envs != "auto":
         if isinstance(eval_envs, float) and eval_envs.is_integer():
             eval_envs = int(eval_envs)
-        if not isinstance(eval_envs, (int, np.integer)) or isinstance(eval_envs, bool) or not 1 <= eval_envs <= config["eval_episodes"]:
+        if (
+            not isinstance(eval_envs, (int, np.integer))
+            or isinstance(eval_envs, bool)
+            or not 1 <= eval_envs <= config["eval_episodes"]
+        ):
             raise ValueError(
                 f"'eval_envs' must be auto or a whole number from 1 to eval_episodes ({config['eval_episodes']}), "
                 f"got {config['eval_envs']!r}."
@@ -790,10 +794,11 @@ def make_balanced_replay_callback(settings: Any, mixing_kwargs: dict[str, Any] |
         for key in ignored:
             kwargs.pop(key)
     try:
-        return BalancedReplayCallback(temperature=settings.temperature, **kwargs)
+        return BalancedReplayCallback(temperature=settings.temperature, output=settings.output, **kwargs)
     except TypeError as error:
         raise ValueError(
-            f"Bad mixing_kwargs {mixing_kwargs!r} for balanced-replay (it takes learning_rate, batch_size, net_arch): {error}"
+            f"Bad mixing_kwargs {mixing_kwargs!r} for balanced-replay "
+            f"(it takes learning_rate, batch_size, net_arch, output): {error}"
         ) from error
 
 

@@ -665,28 +665,37 @@ BALANCED_REPLAY_SPEC = "balanced-replay"
 @dataclass(frozen=True)
 class BalancedReplaySettings:
     """
-    What the spec ``balanced-replay[:init_online_fraction=f][:temperature=T]`` selects: Balanced Replay (Lee et al.
-    2022), in which no strategy chooses ``m``; a prioritized buffer
+    What the spec ``balanced-replay[:init_online_fraction=f][:temperature=T][:output=relu|softplus]`` selects:
+    Balanced Replay (Lee et al. 2022), in which no strategy chooses ``m``; a prioritized buffer
     (:class:`~sb3_road.common.balanced_replay.BalancedReplayBuffer`, with ``init_online_fraction``) and the
     density-ratio update (:class:`~sb3_road.common.callbacks.BalancedReplayCallback`, with ``temperature``) do.
 
     :param init_online_fraction: the online share new online transitions start at, in (0, 1) (default 0.5)
     :param temperature: ``T`` of the priorities ``w^(1/T)``, > 0 (default 5)
+    :param output: the density-ratio network's output function: ``relu`` (the reference's, default) or
+        ``softplus``, which keeps ``w > 0`` and a gradient everywhere, so that the network cannot die
     """
 
     init_online_fraction: float = 0.5
     temperature: float = 5.0
+    output: str = "relu"
 
     def __post_init__(self) -> None:
         if not 0.0 < self.init_online_fraction < 1.0:
             raise ValueError(f"`init_online_fraction` must be in (0, 1), got {self.init_online_fraction}")
         if not self.temperature > 0.0 or not math.isfinite(self.temperature):
             raise ValueError(f"`temperature` must be a positive number, got {self.temperature}")
+        if self.output not in DENSITY_RATIO_OUTPUTS:
+            raise _unknown("`output` of 'balanced-replay'", self.output, DENSITY_RATIO_OUTPUTS)
+
+
+#: the output functions of Balanced Replay's density-ratio network (``w >= 0``)
+DENSITY_RATIO_OUTPUTS = ("relu", "softplus")
 
 
 def _parse_balanced_replay(spec: str, fields: list[str]) -> BalancedReplaySettings:
-    known = ("init_online_fraction", "temperature")
-    kwargs: dict[str, float] = {}
+    known = ("init_online_fraction", "temperature", "output")
+    kwargs: dict[str, Any] = {}
     for position, field in enumerate(fields):
         if "=" in field:
             arg, text = (part.strip() for part in field.split("=", 1))
@@ -748,7 +757,7 @@ def _convert(arg: str, text: str) -> Any:
     try:
         if arg == "arms":
             return tuple(float(item) for item in text.replace("/", ",").split(",") if item.strip())
-        if arg == "bonus":
+        if arg in ("bonus", "output"):
             return text
         if arg in ("seed", "total_timesteps"):
             return None if text.lower() == "none" else int(text)

@@ -808,9 +808,7 @@ def _run(
         run_state["wall_time"] = earlier_wall_time + time.time() - start_time
         if balanced_replay is not None:  # copied into the checkpoint with the logs
             balanced_replay.save_state(os.path.join(out, BALANCED_REPLAY_STATE))
-        return _save_run_checkpoint(
-            out, model, mixing_callback, result, run_state, monitor, dataset_hash, on_checkpoint
-        )
+        return _save_run_checkpoint(out, model, mixing_callback, result, run_state, monitor, dataset_hash, on_checkpoint)
 
     try:
         _pretrain(model, resolved, every, save, progress_bar)

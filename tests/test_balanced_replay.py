@@ -277,6 +277,31 @@ def test_a_dead_density_ratio_network_is_reported(tmp_path, point_dataset):
         assert flags and (all(flag == 1.0 for flag in flags) if dead else all(flag < 1.0 for flag in flags))
 
 
+def test_a_softplus_output_comes_back_where_a_relu_output_stays_dead():
+    # the same network pushed far below 0: the ReLU gives w = 0 and no gradient for good, the softplus gives a small
+    # w > 0 whose gradient lifts it again, towards the true ratio (1: both samples come from one distribution)
+    rng = np.random.default_rng(0)
+    samples = [th.as_tensor(rng.normal(size=(256, n)), dtype=th.float32) for n in (3, 2, 3, 2)]
+    offline, online = tuple(samples[:2]), tuple(samples[2:])
+    means = {}
+    for output in ("relu", "softplus"):
+        th.manual_seed(0)
+        estimator = DensityRatioEstimator(5, net_arch=(16, 16), learning_rate=1e-2, output=output)
+        with th.no_grad():
+            estimator.net[-2].bias.fill_(-20.0)
+        before = estimator(*offline).mean().item()
+        for _ in range(300):
+            _, stats = estimator.update(offline, online)
+        means[output] = (before, stats["w_offline"])
+    assert means["relu"] == (0.0, 0.0)
+    before, after = means["softplus"]
+    assert 0.0 < before < 1e-6 and 0.5 < after < 2.0
+    with pytest.raises(ValueError, match="output must be one of relu, softplus"):
+        DensityRatioEstimator(5, output="sigmoid")
+    with pytest.raises(ValueError, match="`output` must be one of relu, softplus"):
+        BalancedReplayCallback(output="tanh")
+
+
 def test_the_callback_and_the_mixing_callback_check_their_buffers(point_dataset):
     plain = CalQL("MlpPolicy", PointEnv(), replay_buffer_kwargs=dict(dataset=point_dataset), batch_size=16, seed=0)
     with pytest.raises(ValueError, match="needs a BalancedReplayBuffer"):
@@ -328,6 +353,9 @@ def test_the_state_round_trips_exactly(tmp_path, point_dataset):
 def test_the_spec_selects_balanced_replay():
     assert parse_mixing_spec("balanced-replay") == (BalancedReplaySettings(0.5, 5.0), "balanced-replay")
     assert parse_mixing_spec("balanced-replay:0.2:temperature=2") == (BalancedReplaySettings(0.2, 2.0), "balanced-replay")
+    assert parse_mixing_spec("balanced-replay:output=softplus")[0] == BalancedReplaySettings(output="softplus")
+    with pytest.raises(ValueError, match=r"Unknown `output` of 'balanced-replay' 'softmax'.*Known: relu, softplus"):
+        parse_mixing_spec("balanced-replay:output=softmax")
     with pytest.raises(ValueError, match=r"in \(0, 1\)"):
         parse_mixing_spec("balanced-replay:init_online_fraction=1.5")
     with pytest.raises(ValueError, match="Did you mean 'temperature'"):
@@ -346,7 +374,10 @@ def test_configs_build_balanced_replay_and_zoo_refuses_it(npz_dataset):
         model, callbacks, info = build_model({**config, "mixing_kwargs": {"update_every_steps": 250}})
     assert isinstance(model.replay_buffer, BalancedReplayBuffer) and model.replay_buffer.init_online_fraction == 0.4
     assert [type(callback) for callback in callbacks] == [BalancedReplayCallback] and info.strategy is None
-    with pytest.raises(ValueError, match="learning_rate, batch_size, net_arch"):
+    assert callbacks[0].output == "relu"
+    _, callbacks, _ = build_model({**config, "mixing": "balanced-replay:0.4:output=softplus"})
+    assert callbacks[0].output == "softplus"
+    with pytest.raises(ValueError, match="learning_rate, batch_size, net_arch, output"):
         build_model({**config, "mixing_kwargs": {"window": 3}})
     with pytest.raises(ValueError, match="sb3-road train --mixing balanced-replay"):
         MixingSpecCallback("balanced-replay")

@@ -48,7 +48,7 @@ methods:
   appendix: [discounted-ucb, sliding-window-ucb, delayed-ucb]
   sensitivity: [road:c=0.1, road:c=0.5, road:c=2, road:bonus=ucb1:c=0.1, road:bonus=ucb1:c=0.5, road:bonus=ucb1:c=2]
   # Appendix F: Balanced Replay against ROAD and the fixed ratios (which the same tasks' main block runs)
-  balanced_replay: [balanced-replay]
+  balanced_replay: [balanced-replay, balanced-replay:output=softplus]
   # Appendix G: PEX with the fixed ratios and with ROAD (issue 13)
   pex:
     - {mixing: fixed:0.0, params: {policy_expansion: true}, label: pex+fixed:0.0}
@@ -66,5 +66,5 @@ grid:
   - {tasks: [pointmaze-medium-diverse, pointmaze-large-diverse, door-cloned], backbones: [cql], methods: main}
   - {tasks: [pointmaze-medium-diverse, pointmaze-large-diverse, door-cloned], backbones: [calql], methods: appendix}
   - {tasks: [pointmaze-medium-diverse, pointmaze-large-diverse, door-cloned], backbones: [calql], methods: sensitivity}
-  - {tasks: [pointmaze-medium-diverse, door-cloned], backbones: [calql], methods: balanced_replay}
+  - {tasks: [pointmaze-medium-diverse, pointmaze-large-diverse, door-cloned], backbones: [calql], methods: balanced_replay}
   - {tasks: [halfcheetah-random, halfcheetah-medium-replay, halfcheetah-medium], backbones: [cql], methods: pex}

@@ -18,6 +18,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 from torch import nn
 
 from sb3_road.common.buffers import MixedReplayBuffer, MixedReplayBufferSamples
+from sb3_road.mixing import DENSITY_RATIO_OUTPUTS
 
 __all__ = ["BalancedReplayBuffer", "DensityRatioEstimator", "SumTree"]
 
@@ -374,7 +375,9 @@ class DensityRatioEstimator(nn.Module):
     likelihood-free estimation from samples of both buffers), with its optimizer.
 
     An MLP (``net_arch``, ReLU) whose output goes through a ReLU, so ``w >= 0`` (as ``w_activation`` in
-    shlee94/Off2OnRL). The loss is the variational form of the Jensen-Shannon divergence of the reference code:
+    shlee94/Off2OnRL), or through a softplus (``output="softplus"``): a ReLU output can die (``w = 0`` on every
+    input, gradient 0, no recovery), a softplus cannot. The loss is the variational form of the Jensen-Shannon
+    divergence of the reference code:
 
         ``mean_off[-log(2 / (w + 1))] - mean_on[log(2 w / (w + 1))]``
 
@@ -385,6 +388,7 @@ class DensityRatioEstimator(nn.Module):
     :param net_arch: hidden layer sizes (paper: 256, 256)
     :param learning_rate: Adam's learning rate (paper: 3e-4)
     :param temperature: ``T`` of the priorities (paper: 5)
+    :param output: the output function, ``relu`` (the reference's) or ``softplus``
     :param device: PyTorch device
     """
 
@@ -397,9 +401,13 @@ class DensityRatioEstimator(nn.Module):
         net_arch: Sequence[int] = (256, 256),
         learning_rate: float = 3e-4,
         temperature: float = 5.0,
+        output: str = "relu",
         device: th.device | str = "cpu",
     ) -> None:
         super().__init__()
+        if output not in DENSITY_RATIO_OUTPUTS:
+            raise ValueError(f"output must be one of {', '.join(DENSITY_RATIO_OUTPUTS)}, got {output!r}.")
+        outputs = {"relu": nn.ReLU, "softplus": nn.Softplus}
         if temperature <= 0:
             raise ValueError(f"temperature must be positive, got {temperature}.")
         if learning_rate <= 0:
@@ -409,7 +417,7 @@ class DensityRatioEstimator(nn.Module):
         for width in net_arch:
             layers += [nn.Linear(size, int(width)), nn.ReLU()]
             size = int(width)
-        layers += [nn.Linear(size, 1), nn.ReLU()]
+        layers += [nn.Linear(size, 1), outputs[output]()]
         self.net = nn.Sequential(*layers).to(device)
         self.temperature = float(temperature)
         self.learning_rate = float(learning_rate)

@@ -20,7 +20,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_road.common.balanced_replay import BalancedReplayBuffer, DensityRatioEstimator
 from sb3_road.common.buffers import MixedReplayBuffer
-from sb3_road.mixing import PAPER_ARMS, UCB, MixingStrategy, TrainingProgress
+from sb3_road.mixing import DENSITY_RATIO_OUTPUTS, PAPER_ARMS, UCB, MixingStrategy, TrainingProgress
 
 __all__ = ["BalancedReplayCallback", "MixingCallback", "ROADCallback"]
 
@@ -307,6 +307,7 @@ class BalancedReplayCallback(BaseCallback):
     :param learning_rate: the network's learning rate (paper: 3e-4)
     :param batch_size: offline and online samples per network update (paper: 256 of each)
     :param net_arch: the network's hidden layers (paper: 256, 256)
+    :param output: the network's output function, ``relu`` (the reference's) or ``softplus`` (cannot die)
     :param verbose: verbosity
     """
 
@@ -316,6 +317,7 @@ class BalancedReplayCallback(BaseCallback):
         learning_rate: float = 3e-4,
         batch_size: int = 256,
         net_arch: Sequence[int] = (256, 256),
+        output: str = "relu",
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
@@ -323,10 +325,13 @@ class BalancedReplayCallback(BaseCallback):
             raise ValueError(f"`batch_size` must be a positive integer, got {batch_size!r}")
         if not float(temperature) > 0:
             raise ValueError(f"`temperature` must be positive, got {temperature!r}")
+        if output not in DENSITY_RATIO_OUTPUTS:
+            raise ValueError(f"`output` must be one of {', '.join(DENSITY_RATIO_OUTPUTS)}, got {output!r}")
         self.temperature = float(temperature)
         self.learning_rate = float(learning_rate)
         self.batch_size = int(batch_size)
         self.net_arch = tuple(int(width) for width in net_arch)
+        self.output = str(output)
         self.estimator: DensityRatioEstimator | None = None
         self._pending_state: dict[str, Any] | None = None
         self._warned_dead = False
@@ -342,7 +347,7 @@ class BalancedReplayCallback(BaseCallback):
         if self.estimator is None:
             input_dim = int(np.prod(buffer.obs_shape)) + int(buffer.action_dim)
             self.estimator = DensityRatioEstimator(
-                input_dim, self.net_arch, self.learning_rate, self.temperature, device=self.model.device
+                input_dim, self.net_arch, self.learning_rate, self.temperature, self.output, device=self.model.device
             )
             if self._pending_state is not None:
                 self.estimator.load_state_dict_with_optimizer(self._pending_state)
@@ -380,7 +385,7 @@ class BalancedReplayCallback(BaseCallback):
                     "its last ReLU is dead, so its gradient is 0 and it cannot recover. From now on every scored "
                     "transition gets the lowest priority (1e-3), and the batches come almost only from the offline data "
                     "and the online transitions not scored yet. The study saw this in 2 of 5 seeds on PointMaze medium "
-                    "(docs/balanced_replay_pex.md). Try another seed, or a lower `learning_rate` of the network.",
+                    "(docs/balanced_replay_pex.md). A softplus output cannot die: `--mixing balanced-replay:output=softplus`.",
                     RuntimeWarning,
                     stacklevel=2,
                 )
