@@ -161,9 +161,12 @@ def make_proxy_env(channel: Channel, obs_dim: int, act_dim: int, log: list[tuple
     return PipeEnv()
 
 
-def evaluate_remote(channel: Channel, algo) -> float:
-    """Ask the sb3_road process to evaluate, and answer its observations with the deterministic action."""
-    channel.send({"op": "evaluate"})
+def evaluate_remote(channel: Channel, algo, step: int) -> float:
+    """
+    Ask the sb3_road process to evaluate at online step ``step`` (which seeds the evaluation's episodes, as in an
+    sb3_road run), and answer its observations (one row per environment copy) with the deterministic actions.
+    """
+    channel.send({"op": "evaluate", "step": int(step)})
     while True:
         message = channel.receive()
         if "score" in message:
@@ -325,7 +328,7 @@ def worker() -> None:
     mixed = d3rlpy.dataset.MixedReplayBuffer(
         primary_replay_buffer=online, secondary_replay_buffer=offline, secondary_mix_ratio=settings["offline_fraction"]
     )
-    evaluations = [(0, evaluate_remote(channel, algo))]
+    evaluations = [(0, evaluate_remote(channel, algo, 0))]
     rows, periodic_rows = [], []
 
     def callback(algo_, epoch: int, total_step: int) -> None:
@@ -335,7 +338,7 @@ def worker() -> None:
         elif settings["record_every"] and total_step % settings["record_every"] == 0:
             periodic_rows.append(record_terms(algo_, online, offline, picker, settings, env, log))
         if total_step % settings["eval_every"] == 0:
-            evaluations.append((total_step, evaluate_remote(channel, algo_)))
+            evaluations.append((total_step, evaluate_remote(channel, algo_, total_step)))
 
     start = time.time()
     algo.fit_online(
@@ -574,7 +577,7 @@ def main(argv: list[str] | None = None) -> int:
             reply.update(terminated=bool(terminated), truncated=bool(truncated), success=bool(step_info.get("is_success")))
             channel.send(reply)
         elif op == "evaluate":
-            channel.send({"score": evaluator(policy)[0]})
+            channel.send({"score": evaluator(policy, step=request["step"])[0]})
         elif op == "done":
             break
         else:
