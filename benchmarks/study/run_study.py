@@ -2,8 +2,9 @@
 Run the study's grid (``benchmarks/study/protocol.yml``) as plain ``sb3-road train`` processes.
 
 Each (task, backbone, seed) is pre-trained once (``--online-steps 0``); every method then fine-tunes from that saved
-model (``--pretrained``). Runs that already finished are skipped, so the same command continues an interrupted
-grid. Fine-tuning runs are ordered seed by seed (all methods of seed 0 first), so that a partial grid is balanced.
+model (``--pretrained``). Runs that already finished are skipped, and a run that a kill left unfinished goes on
+with ``sb3-road train --resume``, so the same command continues an interrupted grid. Fine-tuning runs are ordered
+seed by seed (all methods of seed 0 first), so that a partial grid is balanced.
 
     python benchmarks/study/run_study.py --out runs/study --workers 2                 # the whole CPU grid
     python benchmarks/study/run_study.py --out runs/study --phase pretrain            # scores after pre-training only
@@ -22,6 +23,8 @@ import time
 from dataclasses import dataclass, field
 
 import yaml
+
+from sb3_road.training import is_unfinished_run
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))
@@ -135,6 +138,16 @@ def make_jobs(protocol: dict, preset: dict, grid: list[tuple[str, str, str, int]
     return jobs
 
 
+def train_args(job: Job) -> list[str]:
+    """
+    :return: the ``sb3-road train`` arguments of ``job``: ``--resume`` for a run that a kill left unfinished (it goes
+        on from its last checkpoint, or from the start when it has none), else the job's own arguments
+    """
+    if is_unfinished_run(job.out):
+        return ["--resume", job.out]
+    return [*job.args, "--out", job.out]
+
+
 def run(jobs: list[Job], workers: int, out: str) -> int:
     """Run the jobs, at most ``workers`` at once, each after the job it depends on. :return: the number that failed"""
     logs = os.path.join(out, "logs")
@@ -169,7 +182,7 @@ def run(jobs: list[Job], workers: int, out: str) -> int:
             todo.remove(job)
             job.state = "running"
             os.makedirs(os.path.dirname(job.out), exist_ok=True)
-            command = ["sb3-road", "train", *job.args, "--out", job.out, "--num-threads", "1", "--no-progress"]
+            command = ["sb3-road", "train", *train_args(job), "--num-threads", "1", "--no-progress"]
             log = open(os.path.join(logs, safe(job.name) + ".log"), "w")
             log.write(" ".join(command) + "\n")
             log.flush()
