@@ -12,7 +12,8 @@ Writes into ``--out``:
 - ``tables.md``: per task and backbone, mean ± standard error over seeds for every method; the best fixed ratio
   (by final score, ties broken by the area under the curve) is marked, and each ROAD row says whether it is above
   it, within noise of it, or below it (within noise: the difference of the means is at most twice its standard
-  error; not judged with one seed);
+  error; not judged with one seed); rows with a prefix (``pex+road``) are set against the best fixed ratio with
+  the same prefix (``pex+fixed:...``);
 - ``raw.tar.xz``: every run's ``config.yml``, ``progress.csv``, ``mixing_history.csv`` and ``summary.yml``.
 """
 
@@ -95,9 +96,13 @@ def tables(rows: list[dict]) -> str:
                 key: mean_se([r[key] for r in mine]) for key in ("pretrain_score", "min_first_10pct", "final_score", "auc")
             }
             stats[method]["n"] = len(mine)
-        fixed = [m for m in methods if m.startswith("fixed:")]
+        # each bandit row is set against the best fixed ratio of its own family (PEX's rows against PEX's fixed rows);
         # ties of the final score (common with success rates) are broken by the area under the curve
-        best = max(fixed, key=lambda m: (stats[m]["final_score"][0], stats[m]["auc"][0])) if fixed else None
+        best_of: dict[str, str] = {}
+        for family in {_family(m) for m in methods}:
+            fixed = [m for m in methods if _family(m) == family and m[len(family) :].startswith("fixed:")]
+            if fixed:
+                best_of[family] = max(fixed, key=lambda m: (stats[m]["final_score"][0], stats[m]["auc"][0]))
         lines += [f"### {task}, {backbone}", ""]
         lines += [
             "| method | seeds | after pre-training | lowest in first 10% | final | AUC | vs best fixed |",
@@ -106,15 +111,22 @@ def tables(rows: list[dict]) -> str:
         for method in methods:
             s = stats[method]
             mark = ""
+            family = _family(method)
+            best = best_of.get(family)
             if method == best:
-                mark = "**best fixed**"
-            elif best is not None and method.startswith(BANDITS):
+                mark = "**best fixed**" if not family else f"**best {family}fixed**"
+            elif best is not None and method[len(family) :].startswith(BANDITS):
                 enough = s["n"] > 1 and stats[best]["n"] > 1
                 mark = _compare(s["final_score"], stats[best]["final_score"]) if enough else "n/a (one seed)"
             cells = [_fmt(*s[key]) for key in METRICS]
             lines.append(f"| {method} | {s['n']} | " + " | ".join(cells) + f" | {mark} |")
         lines.append("")
     return "\n".join(lines)
+
+
+def _family(method: str) -> str:
+    """:return: the prefix of a method label that adds to the mixing (``"pex+"`` of ``pex+road``), or ``""``"""
+    return method.split("+", 1)[0] + "+" if "+" in method else ""
 
 
 def _compare(mine: tuple[float, float], best: tuple[float, float]) -> str:
