@@ -7,7 +7,8 @@ Writes into ``--out``:
 
 - ``runs.csv``: task, backbone, method, seed, the score after pre-training (the pre-training run's own evaluation),
   the lowest score in the first 10% of the online phase, the final score, the area under the curve (the mean of the
-  normalized score over the online phase, trapezoids between evaluations), online steps, wall time;
+  normalized score over the online phase, trapezoids between evaluations), the mixing strategy's rounds, the mean
+  of their rewards and the share of rounds rewarded 0, online steps, wall time;
 - ``pretrain.csv``: the score after pre-training of every pre-training run;
 - ``tables.md``: per task and backbone, mean ± standard error over seeds for every method; the best fixed ratio
   (by final score, ties broken by the area under the curve) is marked, and each ROAD row says whether it is above
@@ -44,6 +45,26 @@ def evaluations(path: str) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(steps), np.asarray(scores)
 
 
+def bandit_columns(path: str) -> dict:
+    """
+    :return: what the mixing strategy saw (``mixing_history.csv``): its number of rounds, the mean of their rewards
+        and the share of rounds whose reward was 0 (a bandit whose rewards are all 0 chooses by its bonus alone);
+        NaN for a run without a history (fixed ratios log one too, their "rounds" are the same episodes)
+    """
+    history = os.path.join(path, "mixing_history.csv")
+    rewards = []
+    if os.path.isfile(history):
+        with open(history, newline="") as file:
+            rewards = [float(row["reward"]) for row in csv.DictReader(file) if row.get("reward", "") != ""]
+    if not rewards:
+        return {"rounds": 0, "round_reward_mean": math.nan, "zero_reward_share": math.nan}
+    return {
+        "rounds": len(rewards),
+        "round_reward_mean": float(np.mean(rewards)),
+        "zero_reward_share": float(np.mean(np.asarray(rewards) == 0.0)),
+    }
+
+
 def run_row(path: str, root: str) -> dict:
     config = yaml.safe_load(open(os.path.join(path, "config.yml")))
     summary = yaml.safe_load(open(os.path.join(path, "summary.yml")))
@@ -66,6 +87,7 @@ def run_row(path: str, root: str) -> dict:
         "min_first_10pct": float(early.min()) if len(early) else math.nan,
         "final_score": float(scores[-1]) if len(scores) else math.nan,
         "auc": auc,
+        **bandit_columns(path),
         "online_steps": int(summary.get("online_steps", 0)),
         "wall_time_s": summary.get("wall_time_s"),
         "path": os.path.relpath(path, root),
