@@ -427,23 +427,41 @@ def exploration_parameter(spec: str) -> float | None:
         return None
 
 
+def without_exploration_parameter(spec: str) -> str:
+    """
+    The strategy of a mixing spec, with its ``c`` left out: ``road:bonus=ucb1:c=2`` -> ``road:bonus=ucb1``, and
+    ``road:0.5`` (``c`` as the bare first value of road/ucb) -> ``road``. The sensitivity plot draws one line per
+    strategy, so that the two readings of Eq. 3 (``road``, ``road:bonus=ucb1``) are not averaged together.
+
+    :param spec: a mixing spec
+    :return: the spec without its ``c`` field
+    """
+    name, *fields = [field.strip() for field in str(spec).split(":")]
+    if fields and "=" not in fields[0] and name.lower() in ("road", "ucb"):
+        fields = fields[1:]
+    return ":".join([name, *(field for field in fields if not re.match(r"c\s*=", field))])
+
+
 def sensitivity_statistics(runs: list[Run]) -> list[list[Any]]:
     """
-    Final normalized score against the exploration parameter ``c``, mean and standard deviation over seeds.
+    Final normalized score against the exploration parameter ``c``, mean and standard deviation over seeds, for
+    each strategy (the spec without its ``c``: ``road`` and ``road:bonus=ucb1`` are two lines).
 
     :param runs: the runs (those without ``c`` are left out)
-    :return: rows ``task, algo, c, mean, std, n_seeds``
+    :return: rows ``task, algo, strategy, c, mean, std, n_seeds``
     """
-    table: dict[tuple[str, str, float], list[float]] = {}
+    table: dict[tuple[str, str, str, float], list[float]] = {}
     for run in runs:
-        c = exploration_parameter(run.config.get("mixing", ""))
+        spec = str(run.config.get("mixing", ""))
+        c = exploration_parameter(spec)
         score = run.final_score()
         if c is None or math.isnan(score):
             continue
-        table.setdefault((run.task, str(run.config.get("algo", "?")), c), []).append(score)
+        key = (run.task, str(run.config.get("algo", "?")), without_exploration_parameter(spec), c)
+        table.setdefault(key, []).append(score)
     return [
-        [task, algo, c, float(np.mean(scores)), float(np.std(scores)), len(scores)]
-        for (task, algo, c), scores in sorted(table.items())
+        [task, algo, strategy, c, float(np.mean(scores)), float(np.std(scores)), len(scores)]
+        for (task, algo, strategy, c), scores in sorted(table.items())
     ]
 
 
@@ -461,16 +479,17 @@ def plot_sensitivity(runs: list[Run], out: str) -> str:
     tasks = sorted({row[0] for row in rows})
     figure, axes = _figure(len(tasks))
     for axis, task in zip(axes, tasks, strict=True):
-        for algo in sorted({row[1] for row in rows if row[0] == task}):
-            data = np.array([row[2:5] for row in rows if row[0] == task and row[1] == algo], dtype=np.float64)
-            axis.errorbar(data[:, 0], data[:, 1], yerr=data[:, 2], marker="o", capsize=3, label=algo)
+        for algo, strategy in sorted({(row[1], row[2]) for row in rows if row[0] == task}):
+            mine = [row[3:6] for row in rows if row[0] == task and row[1] == algo and row[2] == strategy]
+            data = np.array(mine, dtype=np.float64)
+            axis.errorbar(data[:, 0], data[:, 1], yerr=data[:, 2], marker="o", capsize=3, label=f"{algo} {strategy}")
         axis.set_title(task)
         axis.set_xlabel("exploration parameter c")
         axis.set_ylabel("final normalized return")
         axis.legend(fontsize="small")
     _save(figure, out)
     csv_path = csv_path_for(out)
-    _write_csv(csv_path, ["task", "algo", "c", "mean", "std", "n_seeds"], rows)
+    _write_csv(csv_path, ["task", "algo", "strategy", "c", "mean", "std", "n_seeds"], rows)
     return csv_path
 
 

@@ -108,10 +108,28 @@ def test_sensitivity(tmp_path):
         write_run(tmp_path, f"c05_{seed}", mixing="road:c=0.5", seed=seed, evals=[(0, 0.0), (100, score)])
     write_run(tmp_path, "c2", mixing="road:c=2", evals=[(0, 0.0), (100, 0.9)])
     write_run(tmp_path, "fixed", mixing="fixed:0.3", evals=[(100, 0.1)])  # no c: left out
+    # the other reading of Eq. 3 is its own line, not averaged into road's points
+    write_run(tmp_path, "ucb1_c05", mixing="road:bonus=ucb1:c=0.5", evals=[(0, 0.0), (100, 1.0)])
+    write_run(tmp_path, "ucb1_c1", mixing="road:bonus=ucb1", evals=[(0, 0.0), (100, 0.7)])
     rows = read_csv(plots.plot([str(tmp_path / "*")], str(tmp_path / "s.png"), kind="sensitivity"))
-    assert [float(r["c"]) for r in rows] == [0.5, 2.0]
-    assert [float(r["mean"]) for r in rows] == pytest.approx([0.3, 0.9])
-    assert [int(r["n_seeds"]) for r in rows] == [2, 1]
+    assert [(r["strategy"], float(r["c"])) for r in rows] == [
+        ("road", 0.5),
+        ("road", 2.0),
+        ("road:bonus=ucb1", 0.5),
+        ("road:bonus=ucb1", 1.0),
+    ]
+    assert [float(r["mean"]) for r in rows] == pytest.approx([0.3, 0.9, 1.0, 0.7])
+    assert [int(r["n_seeds"]) for r in rows] == [2, 1, 1, 1]
+
+
+@pytest.mark.parametrize(
+    "spec,strategy",
+    [("road", "road"), ("road:0.5", "road"), ("road:c=2", "road"), ("road:bonus=ucb1:c=0.1", "road:bonus=ucb1"),
+     ("road:c=0.1:bonus=ucb1", "road:bonus=ucb1"), ("ucb:2:bonus=ucb1", "ucb:bonus=ucb1"),
+     ("discounted-ucb:0.9:c=2", "discounted-ucb:0.9")],
+)  # fmt: skip
+def test_the_sensitivity_lines_are_the_specs_without_c(spec, strategy):
+    assert plots.without_exploration_parameter(spec) == strategy
 
 
 def test_aggregate(tmp_path):
