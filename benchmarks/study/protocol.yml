@@ -47,6 +47,9 @@ methods:
   main: [fixed:0.0, fixed:0.1, fixed:0.2, fixed:0.3, fixed:0.4, fixed:0.5, buffer, decreasing, uniform, road, road:bonus=ucb1]
   appendix: [discounted-ucb, sliding-window-ucb, delayed-ucb]
   sensitivity: [road:c=0.1, road:c=0.5, road:c=2, road:bonus=ucb1:c=0.1, road:bonus=ucb1:c=0.5, road:bonus=ucb1:c=2]
+  # "If ROAD loses" (issue 10): CQL on PointMaze large did best with Buffer (offline share 0.95-1.00: 200k offline rows), outside the
+  # paper's arms 0.1-0.5; a fixed ratio there, and both readings of ROAD with arms up to 0.9, as extra rows
+  arms: [fixed:0.7, fixed:0.9, "road:arms=0.1,0.3,0.5,0.7,0.9", "road:bonus=ucb1:arms=0.1,0.3,0.5,0.7,0.9"]
   # Appendix F: Balanced Replay against ROAD and the fixed ratios (which the same tasks' main block runs)
   balanced_replay: [balanced-replay, balanced-replay:output=softplus]
   # Appendix G: PEX with the fixed ratios and with ROAD (issue 13)
@@ -67,4 +70,5 @@ grid:
   - {tasks: [pointmaze-medium-diverse, pointmaze-large-diverse, door-cloned], backbones: [calql], methods: appendix}
   - {tasks: [pointmaze-medium-diverse, pointmaze-large-diverse, door-cloned], backbones: [calql], methods: sensitivity}
   - {tasks: [pointmaze-medium-diverse, pointmaze-large-diverse, door-cloned], backbones: [calql], methods: balanced_replay}
+  - {tasks: [pointmaze-large-diverse], backbones: [cql], methods: arms}
   - {tasks: [halfcheetah-random, halfcheetah-medium-replay, halfcheetah-medium], backbones: [cql], methods: pex}
