@@ -42,6 +42,61 @@ def test_the_choice_probabilities_are_the_softmax_of_the_two_q_values():
     np.testing.assert_allclose(probabilities.sum(dim=1).numpy(), 1.0, rtol=1e-6)
 
 
+class _ConstantActor(th.nn.Module):
+    def __init__(self, action):
+        super().__init__()
+        self.action = th.tensor(action)
+
+    def forward(self, observations, deterministic=False):
+        return self.action.expand(len(observations), -1)
+
+
+@pytest.mark.parametrize("inv_temperature", [0.0, 10.0, 1e4])
+def test_the_composite_backup_weights_the_two_proposals_by_the_choice_probabilities(inv_temperature):
+    expansion = PolicyExpansion(_ConstantActor([0.5]), inv_temperature=inv_temperature)
+    next_observations = th.linspace(-1, 1, 7).unsqueeze(1)
+
+    def q_function(obs, actions):  # (B, K, A) -> (B, K): depends on the state and the action
+        return obs[:, :1] * 2.0 + actions.sum(dim=-1)
+
+    offline_q = next_observations[:, 0] * 2.0 + 0.5
+    new_q = th.tensor([0.3, -1.0, 2.0, 0.0, 1.1, -0.2, 0.9])
+    p_new = th.sigmoid(inv_temperature * (new_q - offline_q))
+    value = expansion.backup_value(next_observations, new_q, q_function)
+    th.testing.assert_close(value, (1 - p_new) * offline_q + p_new * new_q)
+    if inv_temperature == 0.0:
+        th.testing.assert_close(value, (offline_q + new_q) / 2)
+    if inv_temperature == 1e4:
+        th.testing.assert_close(value, th.maximum(offline_q, new_q))
+    # an entropy backup changes what the new proposal is worth, not the choice
+    new_value = new_q - 0.1
+    th.testing.assert_close(
+        expansion.backup_value(next_observations, new_q, q_function, new_value), (1 - p_new) * offline_q + p_new * new_value
+    )
+
+
+@pytest.mark.parametrize("backup", ["composite", "new"])
+def test_the_td_target_asks_the_offline_policy_only_with_the_composite_backup(backup):
+    model = _model(cls=CQL, pex_backup=backup)
+    model.pretrain(5)
+    model._expand_policy()
+    model.set_logger(configure(None, [""]))
+    model.replay_buffer.add(  # one online row, so that fixed:0.5-style batches have online rows to draw
+        np.zeros((1, 2), np.float32), np.ones((1, 2), np.float32), np.zeros((1, 2), np.float32),
+        np.zeros(1, np.float32), np.zeros(1, bool), [{}],
+    )  # fmt: skip
+    seen = []
+    hook = model.policy.expansion.offline_actor.register_forward_hook(lambda module, args, out: seen.append(args[0]))
+    model.train(gradient_steps=2, batch_size=32)
+    hook.remove()
+    if backup == "composite":
+        assert [len(observations) for observations in seen] == [32, 32]  # the batch's next observations, each step
+    else:
+        assert seen == []
+    with pytest.raises(ValueError, match="pex_backup"):
+        _model(pex_backup="offline")
+
+
 @pytest.mark.parametrize("inv_temperature", [10.0, 200.0])
 def test_acting_chooses_by_the_softmax_of_the_critics_q_values(inv_temperature):
     model = _model(pex_inv_temperature=inv_temperature)

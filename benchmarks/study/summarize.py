@@ -8,7 +8,8 @@ Writes into ``--out``:
 - ``runs.csv``: task, backbone, method, seed, the score after pre-training (the pre-training run's own evaluation),
   the lowest score in the first 10% of the online phase, the final score, the area under the curve (the mean of the
   normalized score over the online phase, trapezoids between evaluations), the mixing strategy's rounds, the mean
-  of their rewards and the share of rounds rewarded 0, online steps, wall time;
+  of their rewards and the share of rounds rewarded 0, PEX's share of steps taken by the new policy and Balanced
+  Replay's offline share of the batches (each the mean of its logged values), online steps, wall time;
 - ``pretrain.csv``: the score after pre-training of every pre-training run;
 - ``tables.md``: per task and backbone, mean ± standard error over seeds for every method; the best fixed ratio
   (by final score, ties broken by the area under the curve) is marked, and each ROAD row says whether it is above
@@ -32,6 +33,13 @@ import yaml
 STEP, SCORE = "time/total_timesteps", "eval/normalized_score"
 RAW_FILES = ("config.yml", "progress.csv", "mixing_history.csv", "summary.yml")
 METRICS = ("pretrain_score", "min_first_10pct", "final_score", "auc")
+
+
+def logged_mean(path: str, key: str) -> float:
+    """:return: the mean of a logged value over a run's rows of ``progress.csv`` (NaN when it was never logged)"""
+    with open(os.path.join(path, "progress.csv"), newline="") as file:
+        values = [float(row[key]) for row in csv.DictReader(file) if row.get(key, "") != ""]
+    return float(np.mean(values)) if values else math.nan
 
 
 def evaluations(path: str) -> tuple[np.ndarray, np.ndarray]:
@@ -88,6 +96,8 @@ def run_row(path: str, root: str) -> dict:
         "final_score": float(scores[-1]) if len(scores) else math.nan,
         "auc": auc,
         **bandit_columns(path),
+        "pex_new_policy_share": logged_mean(path, "pex/new_policy_share"),
+        "br_offline_fraction": logged_mean(path, "br/offline_fraction"),
         "online_steps": int(summary.get("online_steps", 0)),
         "wall_time_s": summary.get("wall_time_s"),
         "path": os.path.relpath(path, root),

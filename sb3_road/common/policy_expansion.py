@@ -11,7 +11,10 @@ from collections.abc import Callable
 import torch as th
 from torch import nn
 
-__all__ = ["PolicyExpansion"]
+__all__ = ["PEX_BACKUPS", "PolicyExpansion"]
+
+#: the actions at ``s'`` that a PEX model's TD target can take (``CQL(pex_backup=...)``)
+PEX_BACKUPS = ("composite", "new")
 
 #: ``q_function(observations (B, ...), actions (B, 2, A)) -> (B, 2)``: the critic's value of both proposals
 QFunction = Callable[[th.Tensor, th.Tensor], th.Tensor]
@@ -38,10 +41,14 @@ class PolicyExpansion(nn.Module):
     ``alpha * log pi - Q``), and the critic is trained, as always, on the replay buffer, whose online part is what
     the composite policy did. Where this departs from the IQL-based original: IQL's critic bootstraps from a state
     value ``V(s')`` fitted by expectile regression, so its target needs no policy; a SAC-style backup needs an
-    ``a' ~ pi(s')``, and here that is the new policy's (so are the CQL regulariser's policy samples). The offline
-    policy therefore enters the critic's training only through the data it helped collect. The reference also
-    trains the new policy by advantage-weighted regression towards the composite's actions; here it follows the
-    critic's gradient, as SAC does.
+    ``a' ~ pi(s')``. With ``pex_backup="composite"`` (the default) that is the composite policy's: the target is
+    the expectation of the two proposals' Q-values under the choice probabilities (:meth:`backup_value`), so the
+    critic evaluates the policy that acts. With ``pex_backup="new"`` it is the new policy's alone: right after the
+    expansion that policy is untrained, the conservative regulariser pushes its actions' values down, and the
+    target follows them (on HalfCheetah random with CQL, Q on the data fell from -9 to -127 in 10,000 online steps
+    while returns stayed near 0). The CQL regulariser's policy samples are the new policy's in both. The reference
+    also trains the new policy by advantage-weighted regression towards the composite's actions; here it follows
+    the critic's gradient, as SAC does.
 
     :param offline_actor: an actor of the same architecture as the learning one; it holds the offline policy's
         weights from :meth:`expand` on (or from the loaded parameters of a saved model)
@@ -99,6 +106,30 @@ class PolicyExpansion(nn.Module):
             self.n_choices += int(take_new.numel())
             self.n_new_choices += int(take_new.sum())
         return th.where(take_new.unsqueeze(1), new_actions, offline_actions)
+
+    @th.no_grad()
+    def backup_value(
+        self, next_observations: th.Tensor, new_q: th.Tensor, q_function: QFunction, new_value: th.Tensor | None = None
+    ) -> th.Tensor:
+        """
+        The composite policy's value at ``s'`` for a TD target: ``p_off * Q(s', a_off') + p_new * V_new``, with
+        ``[p_off, p_new] = softmax(inv_temperature * [Q(s', a_off'), Q(s', a_new')])``, the probabilities with which
+        the composite would take each proposal there (as :meth:`act` does when acting to learn).
+
+        :param next_observations: the batch's next observations
+        :param new_q: ``Q(s', a_new')`` of the new policy's proposal (the backbone's own target Q), shape (B,)
+        :param q_function: the critic to score the offline policy's proposal with (the target critic), as
+            ``q_function(obs, actions (B, K, A)) -> (B, K)``
+        :param new_value: what the new proposal is worth in the target, if not ``new_q`` (``new_q - alpha * log pi``
+            with an entropy backup); the choice itself goes by ``new_q``
+        :return: the value, shape (B,)
+        """
+        offline_actions = self.offline_actor(next_observations, deterministic=True)
+        offline_q = q_function(next_observations, offline_actions.unsqueeze(1)).float().reshape(-1)
+        new_q = new_q.float().reshape(-1)
+        p_new = self.choice_probabilities(th.stack([offline_q, new_q], dim=1))[:, 1]
+        value = new_q if new_value is None else new_value.float().reshape(-1)
+        return (1.0 - p_new) * offline_q + p_new * value
 
     def pop_new_policy_share(self) -> float | None:
         """:return: the share of choices that took the new policy's action since the last call (None if none)"""

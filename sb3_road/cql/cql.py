@@ -12,7 +12,7 @@ from stable_baselines3.sac import SAC
 
 from sb3_road.common.allocator import keep_freed_memory
 from sb3_road.common.buffers import MixedReplayBuffer
-from sb3_road.common.policy_expansion import PolicyExpansion
+from sb3_road.common.policy_expansion import PEX_BACKUPS, PolicyExpansion
 from sb3_road.common.precision import resolve_precision
 from sb3_road.common.progress import describe
 from sb3_road.common.progress import progress_bar as make_progress_bar
@@ -79,6 +79,9 @@ class CQL(SAC):
         when online learning starts, freeze the pre-trained policy, add a new one (freshly initialised) that the
         actor loss trains, and act with the two composed by the critic's Q-values
     :param pex_inv_temperature: inverse temperature of PEX's choice between the two policies' actions (paper: 10)
+    :param pex_backup: the action at ``s'`` of PEX's TD target: ``"composite"`` (the two proposals weighted by the
+        composite's choice probabilities, :meth:`~sb3_road.common.policy_expansion.PolicyExpansion.backup_value`) or
+        ``"new"`` (the new policy's alone, as without PEX)
     :param stats_window_size: window size for the rollout logging
     :param tensorboard_log: the log location for tensorboard
     :param policy_kwargs: keyword arguments of the policy (``net_arch``, ``orthogonal_init``, ``log_std_bounds``, ...)
@@ -128,6 +131,7 @@ class CQL(SAC):
         precision: str = "auto",
         policy_expansion: bool = False,
         pex_inv_temperature: float = 10.0,
+        pex_backup: str = "composite",
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -146,6 +150,8 @@ class CQL(SAC):
             raise ValueError(f"offline_steps must be >= 0, got {offline_steps}.")
         if not pex_inv_temperature >= 0:
             raise ValueError(f"pex_inv_temperature must be >= 0, got {pex_inv_temperature}.")
+        if pex_backup not in PEX_BACKUPS:
+            raise ValueError(f"pex_backup must be one of {', '.join(PEX_BACKUPS)}, got {pex_backup!r}.")
         super().__init__(
             policy,
             env,
@@ -189,6 +195,7 @@ class CQL(SAC):
         self.precision = precision
         self.policy_expansion = bool(policy_expansion)
         self.pex_inv_temperature = float(pex_inv_temperature)
+        self.pex_backup = str(pex_backup)
         self._pex_expanded = False
         self.log_alpha_prime: th.Tensor | None = None
         self.alpha_prime_optimizer: th.optim.Adam | None = None
@@ -228,6 +235,9 @@ class CQL(SAC):
         if self.policy_expansion and self._pex_expanded:
             # a saved model that had expanded: the frozen offline policy's weights are among the loaded parameters
             self.policy.expansion = PolicyExpansion(self.policy.make_actor(), self.pex_inv_temperature)
+
+    def _min_target_q_values(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        return self.critic_target.q_values(observations, actions).min(dim=0).values
 
     def _expand_policy(self) -> None:
         """
@@ -337,7 +347,12 @@ class CQL(SAC):
                 else:
                     next_actions, next_log_prob = self.actor.sample_from_params(next_mean, next_log_std)
                     target_q = self.critic_target.q_values(next_obs, next_actions).min(dim=0).values
-                if self.backup_entropy:
+                target_q, next_log_prob = target_q.reshape(-1), next_log_prob.reshape(-1)
+                expansion = self.policy.expansion
+                if expansion is not None and self.pex_backup == "composite":
+                    new_value = target_q - ent_coef * next_log_prob if self.backup_entropy else None
+                    target_q = expansion.backup_value(next_obs, target_q, self._min_target_q_values, new_value)
+                elif self.backup_entropy:
                     target_q = target_q - ent_coef * next_log_prob
                 td_target = replay_data.rewards.squeeze(1) + (1 - replay_data.dones.squeeze(1)) * discounts * target_q.view(-1)
 
