@@ -71,4 +71,7 @@ grid:
   - {tasks: [pointmaze-medium-diverse, pointmaze-large-diverse, door-cloned], backbones: [calql], methods: sensitivity}
   - {tasks: [pointmaze-medium-diverse, pointmaze-large-diverse, door-cloned], backbones: [calql], methods: balanced_replay}
   - {tasks: [pointmaze-large-diverse], backbones: [cql], methods: arms}
-  - {tasks: [halfcheetah-random, halfcheetah-medium-replay, halfcheetah-medium], backbones: [cql], methods: pex}
+  # Appendix G's tasks are the HalfCheetah ones; at the cpu preset's 10,000 online steps (10 episodes) their scores
+  # did not move with or without PEX (study README), so the CPU grid runs PEX on the two PointMaze diverse tasks,
+  # where CQL fine-tuning moves, and leaves HalfCheetah to the paper preset
+  - {tasks: [pointmaze-large-diverse, pointmaze-medium-diverse, halfcheetah-random, halfcheetah-medium-replay, halfcheetah-medium], backbones: [cql], methods: pex}
