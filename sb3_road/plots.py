@@ -445,7 +445,7 @@ def without_exploration_parameter(spec: str) -> str:
 def sensitivity_statistics(runs: list[Run]) -> list[list[Any]]:
     """
     Final normalized score against the exploration parameter ``c``, mean and standard deviation over seeds, for
-    each strategy (the spec without its ``c``: ``road`` and ``road:bonus=ucb1`` are two lines).
+    each strategy (the run's label or spec without its ``c``: ``road`` and ``road:bonus=ucb1`` are two lines).
 
     :param runs: the runs (those without ``c`` are left out)
     :return: rows ``task, algo, strategy, c, mean, std, n_seeds``
@@ -457,7 +457,8 @@ def sensitivity_statistics(runs: list[Run]) -> list[list[Any]]:
         score = run.final_score()
         if c is None or math.isnan(score):
             continue
-        key = (run.task, str(run.config.get("algo", "?")), without_exploration_parameter(spec), c)
+        # by the run's label where it has one (`pex+road`: PEX's runs are not averaged into plain ROAD's)
+        key = (run.task, str(run.config.get("algo", "?")), without_exploration_parameter(run.method()), c)
         table.setdefault(key, []).append(score)
     return [
         [task, algo, strategy, c, float(np.mean(scores)), float(np.std(scores)), len(scores)]

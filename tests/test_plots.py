@@ -111,15 +111,17 @@ def test_sensitivity(tmp_path):
     # the other reading of Eq. 3 is its own line, not averaged into road's points
     write_run(tmp_path, "ucb1_c05", mixing="road:bonus=ucb1:c=0.5", evals=[(0, 0.0), (100, 1.0)])
     write_run(tmp_path, "ucb1_c1", mixing="road:bonus=ucb1", evals=[(0, 0.0), (100, 0.7)])
+    write_run(tmp_path, "pex_road", mixing="road", label="pex+road", evals=[(0, 0.0), (100, 0.1)])  # its own line too
     rows = read_csv(plots.plot([str(tmp_path / "*")], str(tmp_path / "s.png"), kind="sensitivity"))
     assert [(r["strategy"], float(r["c"])) for r in rows] == [
+        ("pex+road", 1.0),
         ("road", 0.5),
         ("road", 2.0),
         ("road:bonus=ucb1", 0.5),
         ("road:bonus=ucb1", 1.0),
     ]
-    assert [float(r["mean"]) for r in rows] == pytest.approx([0.3, 0.9, 1.0, 0.7])
-    assert [int(r["n_seeds"]) for r in rows] == [2, 1, 1, 1]
+    assert [float(r["mean"]) for r in rows] == pytest.approx([0.1, 0.3, 0.9, 1.0, 0.7])
+    assert [int(r["n_seeds"]) for r in rows] == [1, 2, 1, 1, 1]
 
 
 @pytest.mark.parametrize(
