@@ -723,6 +723,15 @@ _POSITIONAL: dict[type[MixingStrategy], str] = {
 }
 
 
+def positional_argument(name: str) -> str | None:
+    """
+    :param name: a strategy's name in a mixing spec (``road``, ``fixed``, ...)
+    :return: the argument that a bare first value sets (``c`` for ``road:0.5``), or None for an unknown name
+    """
+    cls = STRATEGIES.get(name.strip().lower())
+    return None if cls is None else _POSITIONAL.get(cls)
+
+
 def _unknown(kind: str, value: str, known: Sequence[str]) -> ValueError:
     close = difflib.get_close_matches(value, known, n=1)
     hint = f" Did you mean {close[0]!r}?" if close else ""

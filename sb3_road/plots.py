@@ -436,8 +436,10 @@ def without_exploration_parameter(spec: str) -> str:
     :param spec: a mixing spec
     :return: the spec without its ``c`` field
     """
+    from sb3_road.mixing import positional_argument
+
     name, *fields = [field.strip() for field in str(spec).split(":")]
-    if fields and "=" not in fields[0] and name.lower() in ("road", "ucb"):
+    if fields and "=" not in fields[0] and positional_argument(name) == "c":
         fields = fields[1:]
     return ":".join([name, *(field for field in fields if not re.match(r"c\s*=", field))])
 
