@@ -45,7 +45,7 @@ class PolicyExpansion(nn.Module):
     the expectation of the two proposals' Q-values under the choice probabilities (:meth:`backup_value`), so the
     critic evaluates the policy that acts. With ``pex_backup="new"`` it is the new policy's alone: right after the
     expansion that policy is untrained, the conservative regulariser pushes its actions' values down, and the
-    target follows them (on HalfCheetah random with CQL, Q on the data fell from -9 to -127 in 10,000 online steps
+    target follows them (on HalfCheetah random with CQL, Q on the data fell from -9 to -128 in 10,000 online steps
     while returns stayed near 0). The CQL regulariser's policy samples are the new policy's in both. The reference
     also trains the new policy by advantage-weighted regression towards the composite's actions; here it follows
     the critic's gradient, as SAC does.
