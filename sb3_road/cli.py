@@ -198,6 +198,12 @@ def _add_plot_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", required=True, metavar="FIG.png", help="the image (.png, .pdf or .svg)")
     parser.add_argument("--kind", choices=PLOT_KINDS, default="curves", help="the figure (default curves)")
     parser.add_argument("--reps", type=int, default=2000, help="bootstrap repetitions of --kind aggregate")
+    parser.add_argument(
+        "--tasks-by-algo",
+        action="store_true",
+        help="count each (task, algorithm) pair as a task, 'TASK (ALGO)', and name methods without the algorithm: "
+        "an aggregate over CQL's and Cal-QL's runs then has one row per method",
+    )
     parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     parser.set_defaults(handler=_run_plot)
 
@@ -205,7 +211,7 @@ def _add_plot_parser(subparsers: argparse._SubParsersAction) -> None:
 def _run_plot(args: argparse.Namespace) -> int:
     from sb3_road.plots import plot
 
-    csv_path = plot(args.runs, args.out, kind=args.kind, reps=args.reps)
+    csv_path = plot(args.runs, args.out, kind=args.kind, reps=args.reps, tasks_by_algo=args.tasks_by_algo)
     print(f"wrote {args.out} and {csv_path}")
     return 0
 

@@ -39,6 +39,8 @@ class Run:
     :param config: its ``config.yml``
     :param progress: columns of ``progress.csv`` (name -> float array, NaN where a row has no value)
     :param mixing_history: ``(steps, m, reward)`` arrays from ``mixing_history.csv`` (empty when absent)
+    :param algo_in_task: name the task with the algorithm, ``"TASK (ALGO)"``, so that one task run with two
+        algorithms counts as two tasks (``sb3-road plot --tasks-by-algo``)
     """
 
     path: str
@@ -47,13 +49,19 @@ class Run:
     mixing_history: tuple[np.ndarray, np.ndarray, np.ndarray] = field(
         default_factory=lambda: (np.zeros(0), np.zeros(0), np.zeros(0))
     )
+    algo_in_task: bool = False
 
     @property
     def task(self) -> str:
         """
         The task's name: the config's ``task``; else the dataset when it is a Minari id (two datasets of one env are
-        two tasks; a file path is not a name, it differs from machine to machine); else the env.
+        two tasks; a file path is not a name, it differs from machine to machine); else the env. With
+        ``algo_in_task``, followed by the algorithm in parentheses.
         """
+        name = self._task_name()
+        return f"{name} ({self.config.get('algo', '?')})" if self.algo_in_task else name
+
+    def _task_name(self) -> str:
         if self.config.get("task"):
             return str(self.config["task"])
         dataset = str(self.config.get("dataset") or "")
@@ -152,8 +160,11 @@ def find_runs(patterns: list[str]) -> list[Run]:
 
 
 def _group(runs: list[Run]) -> dict[str, dict[str, list[Run]]]:
-    """task -> method -> runs; the method names carry the algorithm when the runs use several."""
-    with_algo = len({run.config.get("algo") for run in runs}) > 1
+    """
+    task -> method -> runs; the method names carry the algorithm when the runs use several, unless the task names
+    carry it (``Run.algo_in_task``).
+    """
+    with_algo = len({run.config.get("algo") for run in runs}) > 1 and not any(run.algo_in_task for run in runs)
     groups: dict[str, dict[str, list[Run]]] = {}
     for run in runs:
         groups.setdefault(run.task, {}).setdefault(run.method(with_algo), []).append(run)
@@ -682,7 +693,7 @@ PLOTTERS = {
 }
 
 
-def plot(patterns: list[str], out: str, kind: str = "curves", reps: int = 2000) -> str:
+def plot(patterns: list[str], out: str, kind: str = "curves", reps: int = 2000, tasks_by_algo: bool = False) -> str:
     """
     Draw one of :data:`PLOT_KINDS` from run folders.
 
@@ -690,11 +701,16 @@ def plot(patterns: list[str], out: str, kind: str = "curves", reps: int = 2000) 
     :param out: the image path (``.png``, ``.pdf``, ``.svg``)
     :param kind: the figure
     :param reps: bootstrap repetitions (``aggregate`` only)
+    :param tasks_by_algo: count each (task, algorithm) pair as a task, ``"TASK (ALGO)"``, and name the methods
+        without the algorithm: ``aggregate`` and ``fixed-average`` then pool, say, Cal-QL's and CQL's runs of
+        ``road`` into one row over all the pairs
     :return: the path of the CSV with the numbers behind the figure
     """
     if kind not in PLOTTERS:
         raise ValueError(f"Unknown plot kind {kind!r}; choose one of {', '.join(PLOT_KINDS)}.")
     runs = find_runs(patterns)
+    for run in runs:
+        run.algo_in_task = tasks_by_algo
     directory = os.path.dirname(os.path.abspath(out))
     os.makedirs(directory, exist_ok=True)
     if kind == "aggregate":

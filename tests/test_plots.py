@@ -170,6 +170,27 @@ def test_aggregate_pairs_without_bandits(tmp_path):
     assert probability == {("fixed:0.1", "fixed:0.5"): pytest.approx(1.0), ("fixed:0.5", "fixed:0.1"): pytest.approx(0.0)}
 
 
+def test_tasks_by_algo_pools_two_backbones(tmp_path):
+    # one task run with two algorithms: by default the methods carry the algorithm ("calql/road"); with
+    # tasks_by_algo the (task, algorithm) pairs are the tasks and "road" is one method over both
+    finals = {("calql", 0): (0.9, 0.1), ("calql", 1): (0.7, 0.3), ("cql", 0): (0.2, 0.6), ("cql", 1): (0.0, 0.8)}
+    for (algo, seed), (road, fixed) in finals.items():
+        write_run(tmp_path, f"{algo}_r{seed}", algo=algo, seed=seed, evals=[(10, road)])
+        write_run(tmp_path, f"{algo}_f{seed}", algo=algo, mixing="fixed:0.5", seed=seed, evals=[(10, fixed)])
+    apart = read_csv(plots.plot([str(tmp_path)], str(tmp_path / "apart.png"), kind="fixed-average"))
+    assert {r["method"] for r in apart} == {"calql/fixed:0.5", "calql/road", "cql/fixed:0.5", "cql/road"}
+    assert {r["n_tasks"] for r in apart} == {"1"}
+    pooled = read_csv(plots.plot([str(tmp_path)], str(tmp_path / "pooled.png"), kind="fixed-average", tasks_by_algo=True))
+    by_method = {r["method"]: r for r in pooled}
+    assert set(by_method) == {"fixed:0.5", "road"}
+    # per seed, the mean over the two (task, algorithm) pairs
+    assert float(by_method["road"]["mean"]) == pytest.approx(np.mean([(0.9 + 0.2) / 2, (0.7 + 0.0) / 2]))
+    assert float(by_method["fixed:0.5"]["mean"]) == pytest.approx(np.mean([(0.1 + 0.6) / 2, (0.3 + 0.8) / 2]))
+    assert {r["n_tasks"] for r in pooled} == {"2"}
+    curves = read_csv(plots.plot([str(tmp_path)], str(tmp_path / "c.png"), tasks_by_algo=True))
+    assert {r["task"] for r in curves} == {"Task-v0 (calql)", "Task-v0 (cql)"}
+
+
 def test_pulls(tmp_path):
     # seed 0 pulls 0.1 three times out of four, seed 1 half and half; 0.5 is never pulled by seed 0
     write_run(tmp_path, "r0", seed=0, history=[(10, 0.1, 0.0), (20, 0.1, 1.0), (30, 0.1, 0.0), (40, 0.5, 1.0)])
