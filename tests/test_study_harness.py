@@ -1,10 +1,13 @@
-"""The study's grid runner (benchmarks/study/run_study.py): which command each run of the grid gets."""
+"""The study's scripts: which command each run of the grid gets (run_study.py), and what the summary reads (summarize.py)."""
 
+import csv
 import importlib.util
 import os
 import sys
+import tarfile
 
 import pytest
+import yaml
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -46,3 +49,50 @@ def test_a_killed_run_is_resumed_and_a_new_one_started(run_study, tmp_path):
     # finished: skipped by the runner (the run files and the summary, no marker)
     _touch(fixed.out, "config.yml", "progress.csv", "model.zip", "summary.yml")
     assert run_study.finished(fixed.out)
+
+
+@pytest.fixture(scope="module")
+def summarize():
+    spec = importlib.util.spec_from_file_location("summarize", os.path.join(ROOT, "benchmarks", "study", "summarize.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _run_folder(folder, seed, scores, online_steps=10, pretrained=None):
+    os.makedirs(folder)
+    config = {"seed": seed, "mixing": "road", "online_steps": online_steps, "pretrained": pretrained}
+    with open(os.path.join(folder, "config.yml"), "w") as file:
+        yaml.safe_dump(config, file)
+    with open(os.path.join(folder, "summary.yml"), "w") as file:
+        yaml.safe_dump({"status": "finished", "online_steps": online_steps, "wall_time_s": 1.0}, file)
+    with open(os.path.join(folder, "progress.csv"), "w") as file:
+        file.write("time/total_timesteps,eval/normalized_score\n")
+        file.writelines(f"{step},{score}\n" for step, score in scores)
+
+
+def test_summary_reads_each_runs_folder_with_its_own_pretraining(summarize, tmp_path):
+    # two sessions pre-trained the same task, backbone and seed; each fine-tuning run is set against its own
+    # folder's pre-training, whatever path its config.yml recorded (the folders may have moved)
+    for name, pre_score, method in (("study", 0.2, "road"), ("study5", 0.8, "fixed_0.5")):
+        _run_folder(tmp_path / name / "pretrain" / "maze" / "calql" / "s0", 0, [(0, pre_score)], online_steps=0)
+        _run_folder(
+            tmp_path / name / "finetune" / "maze" / "calql" / method / "s0", 0, [(0, pre_score), (10, 1.0)], pretrained="/gone"
+        )
+    out = tmp_path / "results"
+    roots = [str(tmp_path / "study"), str(tmp_path / "study5")]
+    assert summarize.main(["--runs", *roots, "--out", str(out)]) == 0
+    with open(out / "runs.csv") as file:
+        rows = {row["path"]: row for row in csv.DictReader(file)}
+    assert set(rows) == {"study/finetune/maze/calql/road/s0", "study5/finetune/maze/calql/fixed_0.5/s0"}
+    assert float(rows["study/finetune/maze/calql/road/s0"]["pretrain_score"]) == 0.2
+    assert float(rows["study5/finetune/maze/calql/fixed_0.5/s0"]["pretrain_score"]) == 0.8
+    with open(out / "pretrain.csv") as file:
+        assert [(row["runs"], float(row["score"])) for row in csv.DictReader(file)] == [("study", 0.2), ("study5", 0.8)]
+    with tarfile.open(out / "raw.tar.xz") as archive:
+        names = set(archive.getnames())
+    assert "study5/finetune/maze/calql/fixed_0.5/s0/progress.csv" in names and "study/pretrain/maze/calql/s0/config.yml" in names
+    # two folders of one name would overwrite each other in the archive
+    (tmp_path / "other").mkdir()
+    with pytest.raises(SystemExit, match="distinct names"):
+        summarize.main(["--runs", roots[0], str(tmp_path / "other" / "study"), "--out", str(out)])

@@ -1,7 +1,13 @@
 """
 Summarise the study's runs (``benchmarks/study/run_study.py``): one row per run, one table per task and backbone.
 
-    python benchmarks/study/summarize.py --runs runs/study --out benchmarks/study/results
+    python benchmarks/study/summarize.py --runs runs/study runs/study5 --out benchmarks/study/results
+
+Each ``--runs`` folder is one ``run_study.py --out`` (a session's grid, with its own pre-training): a fine-tuning
+run's score after pre-training is read from the pre-training run of its own folder (``pretrain/TASK/BACKBONE/sN``
+beside ``finetune/TASK/BACKBONE/METHOD/sN``), so two folders may pre-train the same task, backbone and seed.
+``raw.tar.xz`` names every file by its folder (``study5/finetune/...``): ``tar xJf raw.tar.xz -C runs`` brings
+the folders back.
 
 Writes into ``--out``:
 
@@ -10,7 +16,7 @@ Writes into ``--out``:
   normalized score over the online phase, trapezoids between evaluations), the mixing strategy's rounds, the mean
   of their rewards and the share of rounds rewarded 0, PEX's share of steps taken by the new policy and Balanced
   Replay's offline share of the batches (each the mean of its logged values), online steps, wall time;
-- ``pretrain.csv``: the score after pre-training of every pre-training run;
+- ``pretrain.csv``: the score after pre-training of every pre-training run, and its ``--runs`` folder;
 - ``tables.md``: per task and backbone, mean ± standard error over seeds for every method; the best fixed ratio
   (by final score, ties broken by the area under the curve) is marked, and each ROAD row says whether it is above
   it, within noise of it, or below it (within noise: the difference of the means is at most twice its standard
@@ -73,6 +79,12 @@ def bandit_columns(path: str) -> dict:
     }
 
 
+def pretrain_folder(path: str, root: str) -> str:
+    """:return: the pre-training run of the fine-tuning run ``path`` in ``root`` (``run_study.py``'s layout)"""
+    task, backbone, _, seed = os.path.relpath(path, os.path.join(root, "finetune")).split(os.sep)
+    return os.path.join(root, "pretrain", task, backbone, seed)
+
+
 def run_row(path: str, root: str) -> dict:
     config = yaml.safe_load(open(os.path.join(path, "config.yml")))
     summary = yaml.safe_load(open(os.path.join(path, "summary.yml")))
@@ -82,8 +94,8 @@ def run_row(path: str, root: str) -> dict:
     early = scores[(steps > 0) & (steps <= 0.1 * total)]
     auc = float(np.trapezoid(scores, steps) / (steps[-1] - steps[0])) if len(steps) > 1 else math.nan
     pretrain_score = math.nan
-    if config.get("pretrained") and os.path.isdir(config["pretrained"]):
-        _, pre_scores = evaluations(config["pretrained"])
+    if os.path.isdir(pretrain_folder(path, root)):
+        _, pre_scores = evaluations(pretrain_folder(path, root))
         pretrain_score = float(pre_scores[0]) if len(pre_scores) else math.nan
     return {
         "task": parts[0],
@@ -100,8 +112,13 @@ def run_row(path: str, root: str) -> dict:
         "br_offline_fraction": logged_mean(path, "br/offline_fraction"),
         "online_steps": int(summary.get("online_steps", 0)),
         "wall_time_s": summary.get("wall_time_s"),
-        "path": os.path.relpath(path, root),
+        "path": _archive_name(path, root),
     }
+
+
+def _archive_name(path: str, root: str) -> str:
+    """:return: ``path`` named from its ``--runs`` folder on: ``study5/finetune/...``"""
+    return os.path.relpath(path, os.path.dirname(os.path.abspath(root)))
 
 
 def mean_se(values: list[float]) -> tuple[float, float]:
@@ -201,29 +218,35 @@ def finished_runs(root: str, phase: str) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--runs", default="runs/study")
+    parser.add_argument("--runs", nargs="+", default=["runs/study"], help="run_study.py --out folders")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
     args = parser.parse_args(argv)
+    names = [os.path.basename(os.path.abspath(root)) for root in args.runs]
+    if len(set(names)) < len(names):
+        raise SystemExit(f"The --runs folders need distinct names (raw.tar.xz is named by them): {', '.join(args.runs)}.")
     os.makedirs(args.out, exist_ok=True)
-    pre_rows = []
-    for path in finished_runs(args.runs, "pretrain"):
-        task, backbone, seed = os.path.relpath(path, os.path.join(args.runs, "pretrain")).split(os.sep)
-        _, scores = evaluations(path)
-        pre_rows.append(
-            {"task": task, "backbone": backbone, "seed": int(seed[1:]), "score": float(scores[0]) if len(scores) else math.nan}
-        )
+    pre_rows, rows, archived = [], [], []
+    for root, name in zip(args.runs, names, strict=True):
+        for path in finished_runs(root, "pretrain"):
+            task, backbone, seed = os.path.relpath(path, os.path.join(root, "pretrain")).split(os.sep)
+            _, scores = evaluations(path)
+            score = float(scores[0]) if len(scores) else math.nan
+            pre_rows.append({"task": task, "backbone": backbone, "seed": int(seed[1:]), "score": score, "runs": name})
+            archived.append((path, root))
+        for path in finished_runs(root, "finetune"):
+            rows.append(run_row(path, root))
+            archived.append((path, root))
     write_csv(os.path.join(args.out, "pretrain.csv"), pre_rows)
-    rows = [run_row(path, args.runs) for path in finished_runs(args.runs, "finetune")]
     write_csv(os.path.join(args.out, "runs.csv"), rows)
     with open(os.path.join(args.out, "tables.md"), "w") as file:
         file.write(tables(rows))
     with tarfile.open(os.path.join(args.out, "raw.tar.xz"), "w:xz") as archive:
-        for path in finished_runs(args.runs, "pretrain") + finished_runs(args.runs, "finetune"):
+        for path, root in archived:
             for name in RAW_FILES:
                 source = os.path.join(path, name)
                 if os.path.isfile(source):
                     data = open(source, "rb").read()
-                    info = tarfile.TarInfo(os.path.join(os.path.relpath(path, args.runs), name))
+                    info = tarfile.TarInfo(os.path.join(_archive_name(path, root), name))
                     info.size, info.mtime = len(data), 0
                     archive.addfile(info, io.BytesIO(data))
     print(f"{len(pre_rows)} pre-training runs, {len(rows)} fine-tuning runs -> {args.out}")
