@@ -91,7 +91,8 @@ def test_summary_reads_each_runs_folder_with_its_own_pretraining(summarize, tmp_
         assert [(row["runs"], float(row["score"])) for row in csv.DictReader(file)] == [("study", 0.2), ("study5", 0.8)]
     with tarfile.open(out / "raw.tar.xz") as archive:
         names = set(archive.getnames())
-    assert "study5/finetune/maze/calql/fixed_0.5/s0/progress.csv" in names and "study/pretrain/maze/calql/s0/config.yml" in names
+    assert "study5/finetune/maze/calql/fixed_0.5/s0/progress.csv" in names
+    assert "study/pretrain/maze/calql/s0/config.yml" in names
     # two folders of one name would overwrite each other in the archive
     (tmp_path / "other").mkdir()
     with pytest.raises(SystemExit, match="distinct names"):
