@@ -31,6 +31,7 @@ import numpy as np
 __all__ = [
     "STRATEGIES",
     "UCB",
+    "DEFAULT_BONUS",
     "BalancedReplaySettings",
     "Decreasing",
     "DelayedUCB",
@@ -45,6 +46,12 @@ __all__ = [
 ]
 
 PAPER_ARMS = (0.1, 0.2, 0.3, 0.4, 0.5)
+# The bonus of ROAD's UCB and its variants when a spec or a constructor names none: UCB1's ``sqrt(c ln(sum N) / N)``.
+# The printed Eq. 3, ``sqrt(c sum(N) / N)``, stays reachable as ``bonus="paper"`` (``road:bonus=paper``). Chosen by
+# the study of issue 10 (benchmarks/study/README.md, "Which reading is the default"): the two readings are level in
+# every RL cell run there, and only UCB1's concentrates its pulls on the best arm, as the paper's section 5.2 and the
+# proof of its Appendix E describe ROAD.
+DEFAULT_BONUS = "ucb1"
 
 
 @dataclass(frozen=True)
@@ -360,18 +367,19 @@ class UCB(_ArmStrategy):
     After an update of the arm in play (Eq. 2: ``N[m] += 1``, ``R[m] += (r - R[m]) / N[m]``), the next arm is
 
     - an arm never updated, if there is one (ties broken by the seeded RNG);
-    - else ``argmax_m' R[m'] + sqrt(c * sum(N) / N[m'])`` (Eq. 3, ``bonus="paper"``), or the classical
-      UCB1 index ``R[m'] + sqrt(c * ln(sum(N)) / N[m'])`` (``bonus="ucb1"``, used by the proof of Appendix E
-      with ``c = 2``); ties broken by the seeded RNG.
+    - else the classical UCB1 index ``R[m'] + sqrt(c * ln(sum(N)) / N[m'])`` (``bonus="ucb1"``, the default: the
+      index of the proof of Appendix E, there with ``c = 2``), or Eq. 3 as printed,
+      ``argmax_m' R[m'] + sqrt(c * sum(N) / N[m'])`` (``bonus="paper"``); ties broken by the seeded RNG.
 
     The first arm is random (Algorithm 1, line 2).
 
-    Note: the paper's bonus grows like ``sqrt(t)``: on rewards in [0, 1] with ``c = 1`` it keeps pulling every
-    arm a fixed share of the time (its regret is linear). UCB1's ``ln`` bonus concentrates on the best arm.
+    Note: the printed bonus grows like ``sqrt(t)``: on rewards in [0, 1] with ``c = 1`` it keeps pulling every
+    arm a fixed share of the time (its regret is linear). UCB1's ``ln`` bonus concentrates on the best arm, which
+    is why it is the default (:data:`DEFAULT_BONUS`).
 
     :param arms: the candidate fractions (the paper: 0.1, 0.2, 0.3, 0.4, 0.5)
     :param c: the exploration parameter (the paper: 1.0)
-    :param bonus: ``"paper"`` (Eq. 3) or ``"ucb1"``
+    :param bonus: ``"ucb1"`` (the default) or ``"paper"`` (Eq. 3 as printed)
     :param seed: seed of the RNG (first pick, tie breaks); None for a random seed
     """
 
@@ -379,7 +387,7 @@ class UCB(_ArmStrategy):
     BONUSES: ClassVar[tuple[str, ...]] = ("paper", "ucb1")
 
     def __init__(
-        self, arms: Sequence[float] = PAPER_ARMS, c: float = 1.0, bonus: str = "paper", seed: int | None = None
+        self, arms: Sequence[float] = PAPER_ARMS, c: float = 1.0, bonus: str = DEFAULT_BONUS, seed: int | None = None
     ) -> None:
         super().__init__(arms, seed)
         self.c = _check_c(c)
@@ -433,7 +441,7 @@ class DiscountedUCB(UCB):
     :param arms: the candidate fractions
     :param c: the exploration parameter
     :param gamma: the discount, in (0, 1]
-    :param bonus: ``"paper"`` or ``"ucb1"``, as in :class:`UCB`
+    :param bonus: ``"ucb1"`` (the default) or ``"paper"``, as in :class:`UCB`
     :param seed: seed of the RNG; None for a random seed
     """
 
@@ -444,7 +452,7 @@ class DiscountedUCB(UCB):
         arms: Sequence[float] = PAPER_ARMS,
         c: float = 1.0,
         gamma: float = 0.95,
-        bonus: str = "paper",
+        bonus: str = DEFAULT_BONUS,
         seed: int | None = None,
     ) -> None:
         super().__init__(arms, c, bonus, seed)
@@ -497,7 +505,7 @@ class SlidingWindowUCB(UCB):
     :param arms: the candidate fractions
     :param c: the exploration parameter
     :param window: how many recent updates to keep, a positive integer
-    :param bonus: ``"paper"`` or ``"ucb1"``, as in :class:`UCB`
+    :param bonus: ``"ucb1"`` (the default) or ``"paper"``, as in :class:`UCB`
     :param seed: seed of the RNG; None for a random seed
     """
 
@@ -508,7 +516,7 @@ class SlidingWindowUCB(UCB):
         arms: Sequence[float] = PAPER_ARMS,
         c: float = 1.0,
         window: int = 50,
-        bonus: str = "paper",
+        bonus: str = DEFAULT_BONUS,
         seed: int | None = None,
     ) -> None:
         super().__init__(arms, c, bonus, seed)
@@ -566,7 +574,7 @@ class DelayedUCB(UCB):
     :param c: the exploration parameter
     :param mean_delay: ``d``, the mean delay in update intervals, >= 0
     :param max_delay: ``J``, the longest delay credited, in update intervals, >= 0
-    :param bonus: ``"paper"`` or ``"ucb1"``, as in :class:`UCB`
+    :param bonus: ``"ucb1"`` (the default) or ``"paper"``, as in :class:`UCB`
     :param seed: seed of the RNG; None for a random seed
     """
 
@@ -578,7 +586,7 @@ class DelayedUCB(UCB):
         c: float = 1.0,
         mean_delay: float = 1.0,
         max_delay: int = 4,
-        bonus: str = "paper",
+        bonus: str = DEFAULT_BONUS,
         seed: int | None = None,
     ) -> None:
         super().__init__(arms, c, bonus, seed)

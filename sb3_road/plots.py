@@ -442,7 +442,7 @@ def without_exploration_parameter(spec: str) -> str:
     """
     The strategy of a mixing spec, with its ``c`` left out: ``road:bonus=ucb1:c=2`` -> ``road:bonus=ucb1``, and
     ``road:0.5`` (``c`` as the bare first value of road/ucb) -> ``road``. The sensitivity plot draws one line per
-    strategy, so that the two readings of Eq. 3 (``road``, ``road:bonus=ucb1``) are not averaged together.
+    strategy, so that the two readings of Eq. 3 (``road:bonus=paper``, ``road:bonus=ucb1``) are not averaged together.
 
     :param spec: a mixing spec
     :return: the spec without its ``c`` field
@@ -458,7 +458,7 @@ def without_exploration_parameter(spec: str) -> str:
 def sensitivity_statistics(runs: list[Run]) -> list[list[Any]]:
     """
     Final normalized score against the exploration parameter ``c``, mean and standard deviation over seeds, for
-    each strategy (the run's label or spec without its ``c``: ``road`` and ``road:bonus=ucb1`` are two lines).
+    each strategy (the run's label or spec without its ``c``: ``road:bonus=paper`` and ``road:bonus=ucb1`` are two lines).
 
     :param runs: the runs (those without ``c`` are left out)
     :return: rows ``task, algo, strategy, c, mean, std, n_seeds``

@@ -11,7 +11,7 @@ A grid file (YAML) names a base configuration and the axes of the grid::
       task:                           # env id, or env + dataset (+ name, + any key set for this task only)
         - {env: sb3_road/door-binary-v0, dataset: sb3_road/door-cloned-v0}
         - {env: sb3_road/door-binary-v0, dataset: sb3_road/door-cloned-low-v0}
-      mixing: [fixed:0.5, buffer, road, "road:bonus=ucb1"]
+      mixing: [fixed:0.5, buffer, road, "road:bonus=paper"]
       algo: [calql, cql]
       seed: [0, 1, 2, 3]
       c: [0.5, 1.0]                   # any other configuration key is an axis too (like -p c=...)

@@ -15,7 +15,8 @@ The run folder (see ``docs/cli.md`` and ``docs/reliability.md``)::
     balanced_replay.pt    with --mixing balanced-replay: the density-ratio network and its optimizer at the end
     model.zip             the final model
     events.out.tfevents.* TensorBoard logs
-    summary.yml           the numbers of the final summary, with status: finished
+    summary.yml           the numbers of the final summary, the strategy the mixing spec built (mixing_strategy,
+                          its repr with every argument), status: finished
 
 The run writes into ``--out`` directly. A run that is killed leaves ``RUNNING`` and its last complete checkpoint;
 ``sb3-road train --resume DIR`` (:func:`train_run` with ``resume=DIR``) goes on from there and ends as the
@@ -859,6 +860,8 @@ def _run(
             "online_steps": int(model.num_timesteps),
             "offline_steps": int(getattr(model, "_n_offline_updates", 0)),
             "final_mixing_ratio": None if not result.mixing_history else float(result.mixing_history[-1][1]),
+            # the strategy that the spec built, with every argument (ROAD's bonus too, whichever default was in force)
+            "mixing_strategy": None if mixing_callback is None else repr(mixing_callback.strategy),
             "wall_time_s": round(result.wall_time, 1),
         },
     )

@@ -306,6 +306,13 @@ def test_bad_arguments(kwargs, name):
         ROADCallback(**kwargs)
 
 
+def test_road_callback_defaults():
+    # the paper's arms and c; UCB1's bonus unless the printed Eq. 3 is asked for (the study's choice)
+    strategy = ROADCallback(seed=0).strategy
+    assert (strategy.arms, strategy.c, strategy.bonus) == ((0.1, 0.2, 0.3, 0.4, 0.5), 1.0, "ucb1")
+    assert ROADCallback(bonus="paper").strategy.bonus == "paper"
+
+
 def test_bad_strategy_and_state():
     with pytest.raises(ValueError, match="strategy"):
         MixingCallback("road")

@@ -73,6 +73,9 @@ def test_train_writes_the_run_folder(tmp_path, npz_dataset, capsys):
     # the last complete checkpoint is kept (the older ones are pruned), and the run is marked finished
     assert os.listdir(out / "checkpoints") == ["ckpt-0000000020-000000000100"]
     assert "RUNNING" not in os.listdir(out) and yaml.safe_load((out / "summary.yml").read_text())["status"] == "finished"
+    # the strategy that `road` built, with its bonus: UCB1's is the default
+    strategy = yaml.safe_load((out / "summary.yml").read_text())["mixing_strategy"]
+    assert strategy == "UCB(arms=(0.1, 0.2, 0.3, 0.4, 0.5), c=1.0, bonus='ucb1', seed=1)"
 
 
 def test_train_from_an_rl_zoo3_file(tmp_path, npz_dataset, capsys):

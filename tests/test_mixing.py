@@ -331,6 +331,16 @@ def test_registry_and_spec():
     assert isinstance(make_strategy("discounted-ucb", gamma=0.5), DiscountedUCB)
 
 
+@pytest.mark.parametrize("name", ["road", "ucb", "discounted-ucb", "sliding-window-ucb", "delayed-ucb"])
+def test_ucb1_bonus_is_the_default_and_the_printed_one_is_named(name):
+    # the study's choice (benchmarks/study/README.md): a spec without a bonus gets UCB1's; `bonus=paper` is Eq. 3
+    default, _ = parse_mixing_spec(name, seed=0)
+    printed, _ = parse_mixing_spec(f"{name}:bonus=paper", seed=0)
+    assert default.bonus == "ucb1" and printed.bonus == "paper"
+    assert type(default) is type(printed)
+    assert repr(printed) == repr(default).replace("bonus='ucb1'", "bonus='paper'")  # nothing else differs
+
+
 @pytest.mark.parametrize(
     "spec, match",
     [

@@ -31,17 +31,17 @@ def _touch(folder, *names):
 
 def test_a_killed_run_is_resumed_and_a_new_one_started(run_study, tmp_path):
     protocol, preset = run_study.load_protocol(os.path.join(ROOT, "benchmarks", "study", "protocol.yml"), "cpu")
-    grid = run_study.cells(protocol, ["pointmaze-medium-diverse"], ["calql"], ["road", "fixed:0.3"], [0])
+    grid = run_study.cells(protocol, ["pointmaze-medium-diverse"], ["calql"], ["road:bonus=paper", "fixed:0.3"], [0])
     jobs = run_study.make_jobs(protocol, preset, grid, str(tmp_path), "all")
     by_name = {job.name: job for job in jobs}
     pretrain = by_name["pretrain pointmaze-medium-diverse calql s0"]
-    road = by_name["finetune pointmaze-medium-diverse calql road s0"]
+    road = by_name["finetune pointmaze-medium-diverse calql road:bonus=paper s0"]
     fixed = by_name["finetune pointmaze-medium-diverse calql fixed:0.3 s0"]
     assert len(jobs) == 3
     assert road.depends_on is pretrain and fixed.depends_on is pretrain
     # nothing there yet: the job's own arguments, into its folder
     assert run_study.train_args(road) == [*road.args, "--out", road.out]
-    assert "--pretrained" in road.args and road.args[road.args.index("--mixing") + 1] == "road"
+    assert "--pretrained" in road.args and road.args[road.args.index("--mixing") + 1] == "road:bonus=paper"
     # killed mid-run (the folder holds config.yml and the RUNNING marker): `sb3-road train --resume` goes on with it
     _touch(road.out, "config.yml", "progress.csv", "RUNNING")
     assert run_study.train_args(road) == ["--resume", road.out]
@@ -97,3 +97,45 @@ def test_summary_reads_each_runs_folder_with_its_own_pretraining(summarize, tmp_
     (tmp_path / "other").mkdir()
     with pytest.raises(SystemExit, match="distinct names"):
         summarize.main(["--runs", roots[0], str(tmp_path / "other" / "study"), "--out", str(out)])
+
+
+@pytest.fixture(scope="module")
+def name_printed_bonus():
+    path = os.path.join(ROOT, "benchmarks", "study", "name_printed_bonus.py")
+    spec = importlib.util.spec_from_file_location("name_printed_bonus", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_runs_of_the_printed_bonus_get_its_name(name_printed_bonus, tmp_path):
+    def run(method_folder, mixing, label=None):
+        folder = tmp_path / "study" / "finetune" / "maze" / "calql" / method_folder / "s0"
+        folder.mkdir(parents=True)
+        (folder / "config.yml").write_text(yaml.safe_dump({"mixing": mixing, "label": label, "seed": 0}))
+        (folder / "progress.csv").write_text("x\n")
+        return folder
+
+    run("road_c=0.1", "road:c=0.1")
+    run("pex_road", "road", "pex+road")
+    run("road_bonus=ucb1", "road:bonus=ucb1")
+    run("fixed_0.3", "fixed:0.3")
+    run("delayed-ucb_1.5", "delayed-ucb:1.5")
+    assert name_printed_bonus.main([str(tmp_path / "study")]) == 0
+    methods = tmp_path / "study" / "finetune" / "maze" / "calql"
+    assert sorted(os.listdir(methods)) == [
+        "delayed-ucb_1.5_bonus=paper", "fixed_0.3", "pex_road_bonus=paper", "road_bonus=paper_c=0.1", "road_bonus=ucb1"
+    ]  # fmt: skip
+    config = yaml.safe_load((methods / "pex_road_bonus=paper" / "s0" / "config.yml").read_text())
+    assert (config["mixing"], config["label"]) == ("road:bonus=paper", "pex+road:bonus=paper")
+    assert (methods / "pex_road_bonus=paper" / "s0" / "progress.csv").read_text() == "x\n"  # the rest as it was
+    config = yaml.safe_load((methods / "delayed-ucb_1.5_bonus=paper" / "s0" / "config.yml").read_text())
+    assert config["mixing"] == "delayed-ucb:1.5:bonus=paper"  # the bare value stays first
+    assert yaml.safe_load((methods / "road_bonus=ucb1" / "s0" / "config.yml").read_text())["mixing"] == "road:bonus=ucb1"
+    # a second pass finds nothing left to rename; a run whose new name is taken is refused before anything moves
+    assert name_printed_bonus.main([str(tmp_path / "study")]) == 0
+    run("road", "road")
+    (methods / "road_bonus=paper" / "s0").mkdir(parents=True)
+    with pytest.raises(SystemExit, match="exists already"):
+        name_printed_bonus.main([str(tmp_path / "study")])
+    assert yaml.safe_load((methods / "road" / "s0" / "config.yml").read_text())["mixing"] == "road"

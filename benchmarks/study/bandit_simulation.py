@@ -3,7 +3,8 @@ How ROAD's bandit behaves on its own, with the study's and the paper's numbers o
 
 No RL here: each arm m has a fixed probability of success, and a round's reward is the success (0 or 1) of one
 episode, as on the binary tasks with the default interval of one episode. The strategies are sb3_road's own
-(the mixing specs ``road``: Eq. 3 as printed, ``road:bonus=ucb1`` and ``uniform``, read by ``parse_mixing_spec``). For each
+(the mixing specs ``road:bonus=paper``: Eq. 3 as printed, ``road:bonus=ucb1`` and ``uniform``, read by
+``parse_mixing_spec``). For each
 number of rounds it reports, over many repetitions, the share of pulls of the best arm and the regret per round
 against always pulling it.
 
@@ -60,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.time()
     rows = []
     for rounds in args.rounds:
-        for spec in ("road", "road:bonus=ucb1", "uniform"):
+        for spec in ("road:bonus=paper", "road:bonus=ucb1", "uniform"):
             row = {"spec": spec, "rounds": rounds, **simulate(spec, success, rounds, args.repetitions, args.seed)}
             rows.append(row)
             print(

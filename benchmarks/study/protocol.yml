@@ -44,12 +44,14 @@ tasks:
   halfcheetah-medium: {env: HalfCheetah-v5, dataset: sb3_road/halfcheetah-medium-v0, eval_episodes: 5}
 
 methods:
-  main: [fixed:0.0, fixed:0.1, fixed:0.2, fixed:0.3, fixed:0.4, fixed:0.5, buffer, decreasing, uniform, road, road:bonus=ucb1]
-  appendix: [discounted-ucb, sliding-window-ucb, delayed-ucb]
-  sensitivity: [road:c=0.1, road:c=0.5, road:c=2, road:bonus=ucb1:c=0.1, road:bonus=ucb1:c=0.5, road:bonus=ucb1:c=2]
+  # the two readings of Eq. 3, named in full: `road` means road:bonus=ucb1 since the study chose it (README); the runs made
+  # before, when `road` meant the printed bonus, were renamed to road:bonus=paper (name_printed_bonus.py)
+  main: [fixed:0.0, fixed:0.1, fixed:0.2, fixed:0.3, fixed:0.4, fixed:0.5, buffer, decreasing, uniform, road:bonus=paper, road:bonus=ucb1]
+  appendix: [discounted-ucb:bonus=paper, sliding-window-ucb:bonus=paper, delayed-ucb:bonus=paper]
+  sensitivity: [road:bonus=paper:c=0.1, road:bonus=paper:c=0.5, road:bonus=paper:c=2, road:bonus=ucb1:c=0.1, road:bonus=ucb1:c=0.5, road:bonus=ucb1:c=2]
   # "If ROAD loses" (issue 10): CQL on PointMaze large did best with Buffer (offline share 0.95-1.00: 200k offline rows), outside the
   # paper's arms 0.1-0.5; a fixed ratio there, and both readings of ROAD with arms up to 0.9, as extra rows
-  arms: [fixed:0.7, fixed:0.9, "road:arms=0.1,0.3,0.5,0.7,0.9", "road:bonus=ucb1:arms=0.1,0.3,0.5,0.7,0.9"]
+  arms: [fixed:0.7, fixed:0.9, "road:bonus=paper:arms=0.1,0.3,0.5,0.7,0.9", "road:bonus=ucb1:arms=0.1,0.3,0.5,0.7,0.9"]
   # Appendix F: Balanced Replay against ROAD and the fixed ratios (which the same tasks' main block runs)
   balanced_replay: [balanced-replay, balanced-replay:output=softplus]
   # Appendix G: PEX with the fixed ratios and with ROAD (issue 13)
@@ -60,7 +62,7 @@ methods:
     - {mixing: fixed:0.3, params: {policy_expansion: true}, label: pex+fixed:0.3}
     - {mixing: fixed:0.4, params: {policy_expansion: true}, label: pex+fixed:0.4}
     - {mixing: fixed:0.5, params: {policy_expansion: true}, label: pex+fixed:0.5}
-    - {mixing: road, params: {policy_expansion: true}, label: pex+road}
+    - {mixing: road:bonus=paper, params: {policy_expansion: true}, label: pex+road:bonus=paper}
     - {mixing: road:bonus=ucb1, params: {policy_expansion: true}, label: pex+road:bonus=ucb1}
 
 # the grid: each block is tasks x backbones x methods x seeds

@@ -20,7 +20,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_road.common.balanced_replay import BalancedReplayBuffer, DensityRatioEstimator
 from sb3_road.common.buffers import MixedReplayBuffer
-from sb3_road.mixing import DENSITY_RATIO_OUTPUTS, PAPER_ARMS, UCB, MixingStrategy, TrainingProgress
+from sb3_road.mixing import DEFAULT_BONUS, DENSITY_RATIO_OUTPUTS, PAPER_ARMS, UCB, MixingStrategy, TrainingProgress
 
 __all__ = ["BalancedReplayCallback", "MixingCallback", "ROADCallback"]
 
@@ -266,9 +266,16 @@ class ROADCallback(MixingCallback):
     ROAD with the paper's defaults: a :class:`MixingCallback` driven by :class:`sb3_road.mixing.UCB`
     over the arms 0.1, ..., 0.5 with ``c = 1`` (section 5.1).
 
+    The bonus is UCB1's, ``sqrt(c ln(sum N) / N[m])``, unless ``bonus="paper"`` asks for Eq. 3 as printed,
+    ``sqrt(c sum(N) / N[m])``. The study (``benchmarks/study/README.md``) found the two level in every RL cell it
+    ran (Cal-QL on PointMaze medium and large: mean final score 0.78 for both over the two tasks; CQL on PointMaze
+    large: 0.03 and 0.05), while the printed bonus never concentrates: in its bandit simulation the best of five
+    arms got 0.22 of 5,000 pulls with it (uniform: 0.20) and 0.78 with UCB1's. ROAD as the paper describes it
+    (section 5.2, Appendix E) converges, so UCB1's is the default.
+
     :param arms: the candidate fractions
     :param c: UCB's exploration parameter
-    :param bonus: ``"paper"`` (Eq. 3) or ``"ucb1"``
+    :param bonus: ``"ucb1"`` (the default) or ``"paper"`` (Eq. 3 as printed)
     :param seed: seed of the bandit's RNG (first pick, tie breaks)
     :param kwargs: the other arguments of :class:`MixingCallback` (``update_every_episodes``, ``reward``, ...)
     """
@@ -277,7 +284,7 @@ class ROADCallback(MixingCallback):
         self,
         arms: tuple[float, ...] = PAPER_ARMS,
         c: float = 1.0,
-        bonus: str = "paper",
+        bonus: str = DEFAULT_BONUS,
         seed: int | None = None,
         **kwargs: Any,
     ) -> None:
