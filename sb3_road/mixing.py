@@ -29,9 +29,9 @@ from typing import Any, ClassVar
 import numpy as np
 
 __all__ = [
+    "DEFAULT_BONUS",
     "STRATEGIES",
     "UCB",
-    "DEFAULT_BONUS",
     "BalancedReplaySettings",
     "Decreasing",
     "DelayedUCB",
