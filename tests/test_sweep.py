@@ -101,7 +101,9 @@ def test_experiment_grid_files_resolve(name, n_cells, algo):
     cells = load_grid(os.path.join(REPO, "zoo_configs", "experiments", f"{name}.yml")).cells()
     assert len(cells) == n_cells and len({cell.name for cell in cells}) == n_cells
     assert {cell.config["algo"] for cell in cells} == {algo}
-    assert {cell.config["mixing"] for cell in cells} >= {"fixed:0.0", "fixed:0.5", "buffer", "decreasing", "uniform", "road"}
+    # the paper's figures run ROAD as this library reads it; the study runs both readings of Eq. 3, named in full
+    roads = {"road"} if name.startswith("paper") else {"road:bonus=paper", "road:bonus=ucb1"}
+    assert {cell.config["mixing"] for cell in cells} >= {"fixed:0.0", "fixed:0.5", "buffer", "decreasing", "uniform", *roads}
     steps = {(cell.config["dataset"], cell.config["offline_steps"], cell.config["online_steps"]) for cell in cells}
     if name.startswith("paper"):  # Appendix A's step counts
         assert ("D4RL/antmaze/large-play-v1", 1_000_000, 1_000_000) in steps
