@@ -12,13 +12,18 @@ import yaml
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+def _load_script(name):
+    """:return: ``benchmarks/study/NAME.py`` as a module, registered in ``sys.modules`` (dataclasses look it up there)"""
+    spec = importlib.util.spec_from_file_location(name, os.path.join(ROOT, "benchmarks", "study", f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
 @pytest.fixture(scope="module")
 def run_study():
-    spec = importlib.util.spec_from_file_location("run_study", os.path.join(ROOT, "benchmarks", "study", "run_study.py"))
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["run_study"] = module  # its dataclasses look their module up there
-    spec.loader.exec_module(module)
-    yield module
+    yield _load_script("run_study")
     sys.modules.pop("run_study", None)
 
 
@@ -53,10 +58,8 @@ def test_a_killed_run_is_resumed_and_a_new_one_started(run_study, tmp_path):
 
 @pytest.fixture(scope="module")
 def summarize():
-    spec = importlib.util.spec_from_file_location("summarize", os.path.join(ROOT, "benchmarks", "study", "summarize.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    yield _load_script("summarize")
+    sys.modules.pop("summarize", None)
 
 
 def _run_folder(folder, seed, scores, online_steps=10, pretrained=None):
@@ -101,11 +104,8 @@ def test_summary_reads_each_runs_folder_with_its_own_pretraining(summarize, tmp_
 
 @pytest.fixture(scope="module")
 def name_printed_bonus():
-    path = os.path.join(ROOT, "benchmarks", "study", "name_printed_bonus.py")
-    spec = importlib.util.spec_from_file_location("name_printed_bonus", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    yield _load_script("name_printed_bonus")
+    sys.modules.pop("name_printed_bonus", None)
 
 
 def test_runs_of_the_printed_bonus_get_its_name(name_printed_bonus, tmp_path):
