@@ -90,6 +90,9 @@ def test_summary_reads_each_runs_folder_with_its_own_pretraining(summarize, tmp_
     assert set(rows) == {"study/finetune/maze/calql/road/s0", "study5/finetune/maze/calql/fixed_0.5/s0"}
     assert float(rows["study/finetune/maze/calql/road/s0"]["pretrain_score"]) == 0.2
     assert float(rows["study5/finetune/maze/calql/fixed_0.5/s0"]["pretrain_score"]) == 0.8
+    with open(out / "tables.md") as file:  # one table per folder: each row's seeds share their pre-training
+        headings = [line for line in file if line.startswith("### ")]
+    assert headings == ["### maze, calql (`study`)\n", "### maze, calql (`study5`)\n"]
     with open(out / "pretrain.csv") as file:
         assert [(row["runs"], float(row["score"])) for row in csv.DictReader(file)] == [("study", 0.2), ("study5", 0.8)]
     with tarfile.open(out / "raw.tar.xz") as archive:

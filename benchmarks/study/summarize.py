@@ -11,17 +11,18 @@ the folders back.
 
 Writes into ``--out``:
 
-- ``runs.csv``: task, backbone, method, seed, the score after pre-training (the pre-training run's own evaluation),
-  the lowest score in the first 10% of the online phase, the final score, the area under the curve (the mean of the
-  normalized score over the online phase, trapezoids between evaluations), the mixing strategy's rounds, the mean
-  of their rewards and the share of rounds rewarded 0, PEX's share of steps taken by the new policy and Balanced
-  Replay's offline share of the batches (each the mean of its logged values), online steps, wall time;
+- ``runs.csv``: task, backbone, ``--runs`` folder, method, seed, the score after pre-training (the pre-training
+  run's own evaluation), the lowest score in the first 10% of the online phase, the final score, the area under the
+  curve (the mean of the normalized score over the online phase, trapezoids between evaluations), the mixing
+  strategy's rounds, the mean of their rewards and the share of rounds rewarded 0, PEX's share of steps taken by the
+  new policy and Balanced Replay's offline share of the batches (each the mean of its logged values), online steps,
+  wall time;
 - ``pretrain.csv``: the score after pre-training of every pre-training run, and its ``--runs`` folder;
-- ``tables.md``: per task and backbone, mean ± standard error over seeds for every method; the best fixed ratio
-  (by final score, ties broken by the area under the curve) is marked, and each ROAD row says whether it is above
-  it, within noise of it, or below it (within noise: the difference of the means is at most twice its standard
-  error; not judged with one seed); rows with a prefix (``pex+road``) are set against the best fixed ratio with
-  the same prefix (``pex+fixed:...``);
+- ``tables.md``: per task, backbone and ``--runs`` folder, mean ± standard error over seeds for every method; the
+  best fixed ratio (by final score, ties broken by the area under the curve) is marked, and each ROAD row says
+  whether it is above it, within noise of it, or below it (within noise: the difference of the means is at most
+  twice its standard error; not judged with one seed); rows with a prefix (``pex+road``) are set against the best
+  fixed ratio with the same prefix (``pex+fixed:...``);
 - ``raw.tar.xz``: every run's ``config.yml``, ``progress.csv``, ``mixing_history.csv`` and ``summary.yml``.
 """
 
@@ -100,6 +101,7 @@ def run_row(path: str, root: str) -> dict:
     return {
         "task": parts[0],
         "backbone": parts[1],
+        "runs": os.path.basename(os.path.abspath(root)),
         "method": config.get("label") or config.get("mixing"),
         "seed": int(config["seed"]),
         "pretrain_score": pretrain_score,
@@ -134,9 +136,14 @@ BANDITS = ("road", "discounted-ucb", "sliding-window-ucb", "delayed-ucb")
 
 
 def tables(rows: list[dict]) -> str:
+    """
+    :param rows: :func:`run_row`'s rows
+    :return: one table per task, backbone and ``--runs`` folder: the rows of one table share their pre-training
+        (each seed's), so a method run again in a later session's folder is a row of that folder's table
+    """
     lines = []
-    for task, backbone in sorted({(r["task"], r["backbone"]) for r in rows}):
-        cell = [r for r in rows if r["task"] == task and r["backbone"] == backbone]
+    for task, backbone, runs in sorted({(r["task"], r["backbone"], r["runs"]) for r in rows}):
+        cell = [r for r in rows if (r["task"], r["backbone"], r["runs"]) == (task, backbone, runs)]
         methods = sorted({r["method"] for r in cell}, key=_method_order)
         stats = {}
         for method in methods:
@@ -152,7 +159,7 @@ def tables(rows: list[dict]) -> str:
             fixed = [m for m in methods if _family(m) == family and m[len(family) :].startswith("fixed:")]
             if fixed:
                 best_of[family] = max(fixed, key=lambda m: (stats[m]["final_score"][0], stats[m]["auc"][0]))
-        lines += [f"### {task}, {backbone}", ""]
+        lines += [f"### {task}, {backbone} (`{runs}`)", ""]
         lines += [
             "| method | seeds | after pre-training | lowest in first 10% | final | AUC | vs best fixed |",
             "| --- | ---: | ---: | ---: | ---: | ---: | --- |",
