@@ -22,6 +22,9 @@ import sys
 
 import yaml
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from run_study import safe as folder_name  # run_study.py's rule for a method's folder
+
 UCB_NAMES = ("road", "ucb", "discounted-ucb", "sliding-window-ucb", "delayed-ucb")
 
 
@@ -56,11 +59,6 @@ def check_same_strategy(old: str, new: str) -> None:
         raise SystemExit(f"{new!r} does not build the strategy of {old!r} with the printed bonus; nothing was changed.")
 
 
-def folder_name(text: str) -> str:
-    """:return: ``text`` as ``run_study.py`` names its folder (``/`` and ``:`` become ``_``)"""
-    return "".join(char if char.isalnum() or char in "-_.=" else "_" for char in text)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", help="run_study.py --out folders")
@@ -81,17 +79,14 @@ def main(argv: list[str] | None = None) -> int:
             new_method_folder = os.path.join(os.path.dirname(method_folder), folder_name(label or mixing))
             if os.path.basename(method_folder) != folder_name(str(config.get("label") or config["mixing"])):
                 raise SystemExit(f"{run}: its folder is not named by its spec; not touched.")
-            moves.append((run, config_path, mixing, label, os.path.join(new_method_folder, os.path.basename(run))))
-    for run, _, mixing, label, target in moves:
+            moves.append((run, config_path, config, mixing, label, os.path.join(new_method_folder, os.path.basename(run))))
+    for run, _, _, mixing, label, target in moves:
         print(f"{run} -> {target}: mixing {mixing}" + (f", label {label}" if label else ""))
         if os.path.exists(target):
             raise SystemExit(f"{target} exists already; nothing was changed after the runs listed above.")
     if args.dry_run:
         return 0
-    for run, config_path, mixing, label, target in moves:
-        with open(config_path) as file:
-            text = file.read()
-        config = yaml.safe_load(text)
+    for run, config_path, config, mixing, label, target in moves:
         config["mixing"] = mixing
         if label:
             config["label"] = label

@@ -94,9 +94,9 @@ def run_row(path: str, root: str) -> dict:
     total = float(config["online_steps"])
     early = scores[(steps > 0) & (steps <= 0.1 * total)]
     auc = float(np.trapezoid(scores, steps) / (steps[-1] - steps[0])) if len(steps) > 1 else math.nan
-    pretrain_score = math.nan
-    if os.path.isdir(pretrain_folder(path, root)):
-        _, pre_scores = evaluations(pretrain_folder(path, root))
+    pretrain_score, pretrain = math.nan, pretrain_folder(path, root)
+    if os.path.isdir(pretrain):
+        _, pre_scores = evaluations(pretrain)
         pretrain_score = float(pre_scores[0]) if len(pre_scores) else math.nan
     return {
         "task": parts[0],
@@ -249,11 +249,11 @@ def main(argv: list[str] | None = None) -> int:
         file.write(tables(rows))
     with tarfile.open(os.path.join(args.out, "raw.tar.xz"), "w:xz") as archive:
         for path, root in archived:
-            for name in RAW_FILES:
-                source = os.path.join(path, name)
+            for file_name in RAW_FILES:
+                source = os.path.join(path, file_name)
                 if os.path.isfile(source):
                     data = open(source, "rb").read()
-                    info = tarfile.TarInfo(os.path.join(_archive_name(path, root), name))
+                    info = tarfile.TarInfo(os.path.join(_archive_name(path, root), file_name))
                     info.size, info.mtime = len(data), 0
                     archive.addfile(info, io.BytesIO(data))
     print(f"{len(pre_rows)} pre-training runs, {len(rows)} fine-tuning runs -> {args.out}")
