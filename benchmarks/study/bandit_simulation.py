@@ -10,6 +10,11 @@ against always pulling it.
 
     python benchmarks/study/bandit_simulation.py --out benchmarks/study/results/bandit_simulation.json
 
+``--specs`` simulates other mixing specs in place of the three, e.g. the sensitivity to c of both readings:
+
+    python benchmarks/study/bandit_simulation.py --specs road:bonus=paper:c=0.1 road:bonus=ucb1:c=0.1 ... \
+        --out benchmarks/study/results/bandit_simulation_c.json
+
 The arm probabilities are an assumption (a gap of 0.1 between the best arm and the next), not a measurement.
 """
 
@@ -22,6 +27,7 @@ import numpy as np
 from sb3_road.mixing import TrainingProgress, parse_mixing_spec
 
 ARMS = (0.1, 0.2, 0.3, 0.4, 0.5)
+DEFAULT_SPECS = ("road:bonus=paper", "road:bonus=ucb1", "uniform")
 
 
 def simulate(spec: str, success: np.ndarray, rounds: int, repetitions: int, seed: int) -> dict:
@@ -55,17 +61,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, nargs="*", default=[50, 500, 5000])
     parser.add_argument("--repetitions", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--specs", nargs="+", default=list(DEFAULT_SPECS), help="mixing specs to simulate (arms 0.1..0.5, as ROAD's)"
+    )
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
     success = np.asarray(args.success)
     start = time.time()
     rows = []
     for rounds in args.rounds:
-        for spec in ("road:bonus=paper", "road:bonus=ucb1", "uniform"):
+        for spec in args.specs:
             row = {"spec": spec, "rounds": rounds, **simulate(spec, success, rounds, args.repetitions, args.seed)}
             rows.append(row)
             print(
-                f"{spec:16s} {rounds:6d} rounds: best arm {row['best_arm_share']:.3f} ± {row['best_arm_share_se']:.3f} "
+                f"{spec:22s} {rounds:6d} rounds: best arm {row['best_arm_share']:.3f} ± {row['best_arm_share_se']:.3f} "
                 f"of pulls, regret {row['regret_per_round']:.3f} ± {row['regret_per_round_se']:.3f} per round",
                 flush=True,
             )
