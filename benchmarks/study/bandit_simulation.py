@@ -62,10 +62,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repetitions", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
-        "--specs", nargs="+", default=list(DEFAULT_SPECS), help="mixing specs to simulate (arms 0.1..0.5, as ROAD's)"
+        "--specs", nargs="+", default=list(DEFAULT_SPECS), help="bandit specs over the arms 0.1..0.5 (road, uniform, ...)"
     )
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
+    for spec in args.specs:
+        try:
+            strategy, _ = parse_mixing_spec(spec, seed=args.seed)
+        except ValueError as error:
+            parser.error(f"--specs {spec!r}: {error}")
+        if tuple(getattr(strategy, "arms", None) or ()) != ARMS:
+            parser.error(
+                f"--specs {spec!r} is not a bandit over the arms {ARMS}; give a strategy with those arms (road, uniform, ...)"
+            )
     success = np.asarray(args.success)
     start = time.time()
     rows = []
