@@ -74,6 +74,15 @@ def _run_folder(folder, seed, scores, online_steps=10, pretrained=None):
         file.writelines(f"{step},{score}\n" for step, score in scores)
 
 
+def test_no_workers_is_refused_before_anything_runs(run_study, tmp_path, capsys):
+    # --workers 0 used to loop forever: runs were ready but none could start
+    with pytest.raises(SystemExit) as raised:
+        run_study.main(["--out", str(tmp_path / "grid"), "--workers", "0", "--tasks", "pointmaze-medium-diverse"])
+    assert raised.value.code == 2
+    assert "--workers 0" in capsys.readouterr().err
+    assert not os.path.exists(tmp_path / "grid")
+
+
 def test_summary_reads_each_runs_folder_with_its_own_pretraining(summarize, tmp_path):
     # two sessions pre-trained the same task, backbone and seed; each fine-tuning run is set against its own
     # folder's pre-training, whatever path its config.yml recorded (the folders may have moved)

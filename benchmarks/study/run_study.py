@@ -198,17 +198,19 @@ def run(jobs: list[Job], workers: int, out: str) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--protocol", default=os.path.join(HERE, "protocol.yml"))
-    parser.add_argument("--preset", default="cpu")
-    parser.add_argument("--out", default="runs/study")
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--phase", choices=["pretrain", "all"], default="all")
-    parser.add_argument("--tasks", nargs="*")
-    parser.add_argument("--backbones", nargs="*")
-    parser.add_argument("--methods", nargs="*")
-    parser.add_argument("--seeds", nargs="*", type=int)
+    parser.add_argument("--protocol", default=os.path.join(HERE, "protocol.yml"), help="the grid's YAML file")
+    parser.add_argument("--preset", default="cpu", help="the protocol's preset: steps, networks, seeds (cpu or paper)")
+    parser.add_argument("--out", default="runs/study", help="folder of the run folders and logs; reused to resume")
+    parser.add_argument("--workers", type=int, default=2, help="runs at once, each with one torch thread")
+    parser.add_argument("--phase", choices=["pretrain", "all"], default="all", help="pre-training only, or everything")
+    parser.add_argument("--tasks", nargs="*", help="only these tasks of the protocol (default: all of its blocks)")
+    parser.add_argument("--backbones", nargs="*", help="only these backbones (cql, calql)")
+    parser.add_argument("--methods", nargs="*", help="these mixing specs instead of the blocks' (e.g. fixed:0.3 road)")
+    parser.add_argument("--seeds", nargs="*", type=int, help="these seeds instead of the preset's")
     parser.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     args = parser.parse_args(argv)
+    if args.workers < 1:
+        parser.error(f"--workers {args.workers}: at least one run must run at a time; pass --workers 1 or more.")
     protocol, preset = load_protocol(args.protocol, args.preset)
     unknown = [task for task in args.tasks or [] if task not in protocol["tasks"]]
     if unknown:
