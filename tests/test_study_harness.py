@@ -74,6 +74,17 @@ def _run_folder(folder, seed, scores, online_steps=10, pretrained=None):
         file.writelines(f"{step},{score}\n" for step, score in scores)
 
 
+def test_the_grid_runs_seed_by_seed_across_blocks(run_study):
+    # road:bonus=ucb1 is in the main block, the c rows in the sensitivity block: a grid cut short must still have
+    # every selected method on its first seeds, not one block's five seeds and nothing of the next
+    protocol, _ = run_study.load_protocol(os.path.join(ROOT, "benchmarks", "study", "protocol.yml"), "cpu")
+    methods = ["road:bonus=ucb1", "road:bonus=paper:c=0.1", "road:bonus=ucb1:c=2"]
+    grid = run_study.cells(protocol, ["pointmaze-large-diverse"], ["calql"], methods, [0, 1, 2])
+    assert [(run_study.method_entry(method)[0], seed) for _, _, method, seed in grid] == [
+        (method, seed) for seed in (0, 1, 2) for method in methods
+    ]
+
+
 def test_no_workers_is_refused_before_anything_runs(run_study, tmp_path, capsys):
     # --workers 0 used to loop forever: runs were ready but none could start
     with pytest.raises(SystemExit) as raised:

@@ -73,7 +73,10 @@ def method_entry(method: "str | dict") -> tuple[str, str, dict]:
 
 
 def cells(protocol: dict, tasks, backbones, methods, seeds) -> list[tuple[str, str, "str | dict", int]]:
-    """:return: the ``(task, backbone, method, seed)`` cells of the grid that pass the filters, without repeats"""
+    """
+    :return: the ``(task, backbone, method, seed)`` cells of the grid that pass the filters, without repeats, seed by
+        seed (all cells of the first seed first, in the protocol's order)
+    """
     out: list[tuple[str, str, str | dict, int]] = []
     for block in protocol["grid"]:
         block_methods = protocol["methods"][block["methods"]]
@@ -88,7 +91,9 @@ def cells(protocol: dict, tasks, backbones, methods, seeds) -> list[tuple[str, s
                         cell = (task, backbone, method, seed)
                         if cell not in out:
                             out.append(cell)
-    return out
+    # seed by seed across the blocks too (a stable sort keeps the blocks' order within a seed), so that a grid cut
+    # short has every selected method on its first seeds
+    return sorted(out, key=lambda cell: cell[3])
 
 
 def base_args(protocol: dict, preset: dict, task: str, backbone: str, seed: int) -> list[str]:
