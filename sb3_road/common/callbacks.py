@@ -269,9 +269,9 @@ class ROADCallback(MixingCallback):
     The bonus is UCB1's, ``sqrt(c ln(sum N) / N[m])``, unless ``bonus="paper"`` asks for Eq. 3 as printed,
     ``sqrt(c sum(N) / N[m])``. The study (``benchmarks/study/README.md``) found the two level in every RL cell it
     ran (Cal-QL on PointMaze medium and large: mean final score 0.78 for both over the two tasks; CQL on PointMaze
-    large: 0.03 and 0.05), while the printed bonus never concentrates: in its bandit simulation the best of five
-    arms got 0.22 of 5,000 pulls with it (uniform: 0.20) and 0.78 with UCB1's. ROAD as the paper describes it
-    (section 5.2, Appendix E) converges, so UCB1's is the default.
+    medium: 0.93 and 0.95, on PointMaze large: 0.03 and 0.05), while the printed bonus never concentrates: in its
+    bandit simulation the best of five arms got 0.22 of 5,000 pulls with it (uniform: 0.20) and 0.78 with UCB1's.
+    ROAD as the paper describes it (section 5.2, Appendix E) converges, so UCB1's is the default.
 
     :param arms: the candidate fractions
     :param c: UCB's exploration parameter
