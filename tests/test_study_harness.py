@@ -162,3 +162,46 @@ def test_runs_of_the_printed_bonus_get_its_name(name_printed_bonus, tmp_path):
     with pytest.raises(SystemExit, match="exists already"):
         name_printed_bonus.main([str(tmp_path / "study")])
     assert yaml.safe_load((methods / "road" / "s0" / "config.yml").read_text())["mixing"] == "road"
+
+
+@pytest.fixture(scope="module")
+def arm_gaps():
+    yield _load_script("arm_gaps")
+    sys.modules.pop("arm_gaps", None)
+
+
+def test_arm_gaps_against_rewards_worked_by_hand(arm_gaps, tmp_path, capsys):
+    cell = tmp_path / "study" / "finetune" / "maze" / "calql"
+
+    def run(method, seed, rewards, finished=True):
+        folder = cell / method / f"s{seed}"
+        folder.mkdir(parents=True)
+        (folder / "mixing_history.csv").write_text(
+            "step,m,reward\n" + "".join(f"{i},0.3,{r}\n" for i, r in enumerate(rewards))
+        )
+        if finished:
+            (folder / "summary.yml").write_text("status: finished\n")
+
+    for m, seeds in {"0.1": [[0, 1]], "0.2": [[0], [1]], "0.3": [[1, 0]], "0.4": [[1, 1]], "0.5": [[0, 0]]}.items():
+        for seed, rewards in enumerate(seeds):
+            run(f"fixed_{m}", seed, rewards)
+    run("fixed_0.5", 7, [1, 1, 1, 1], finished=False)  # a run cut short is not counted
+    run("road_bonus=paper", 0, [0] * 10)
+    run("road_bonus=ucb1", 0, [1] * 20)
+    out = tmp_path / "gaps.csv"
+    assert arm_gaps.main(["--runs", str(tmp_path / "study"), "--out", str(out)]) == 0
+    with open(out) as file:
+        (row,) = list(csv.DictReader(file))
+    # means 0.5, 0.5, 0.5, 1.0, 0.0 (arm 0.2 pools its two seeds); squared deviations 0.5 + 0.5 + 0.5 + 0 + 0 over
+    # 5 degrees of freedom (2 rounds per arm, less one each), so sigma^2 = 1.5 / 5 = 0.3
+    assert [float(row[f"mean_{m}"]) for m in ("0.1", "0.2", "0.3", "0.4", "0.5")] == [0.5, 0.5, 0.5, 1.0, 0.0]
+    assert row["rounds_0.5"] == "2"
+    assert float(row["sigma"]) == pytest.approx(0.3**0.5, abs=1e-4)
+    assert row["best_arm"] == "0.4"
+    assert float(row["gap_best_next"]) == 0.5 and float(row["gap_best_worst"]) == 1.0
+    assert float(row["rounds_needed_best_next"]) == pytest.approx(8 * 0.3 / 0.25, abs=0.05)
+    assert float(row["rounds_needed_best_worst"]) == pytest.approx(8 * 0.3, abs=0.05)
+    assert float(row["road_rounds"]) == 15.0 and float(row["road_rounds_per_arm"]) == 3.0
+    with pytest.raises(SystemExit):
+        arm_gaps.main(["--runs", str(tmp_path)])
+    assert "has no finetune/ folder" in capsys.readouterr().err

@@ -1,0 +1,123 @@
+"""
+How far apart ROAD's arms are, against the noise of one round's reward: could a bandit tell them apart in the
+rounds a run gives it? (Issue 10, "If ROAD loses": the noise of the reward per interval.)
+
+    python benchmarks/study/arm_gaps.py --runs runs/study runs/study5 --out benchmarks/study/results/arm_gaps.csv
+
+For every (``--runs`` folder, task, backbone) that has runs of the fixed ratios 0.1-0.5 (ROAD's arms), it pools
+the rounds of each ``fixed:m`` run over its seeds (``mixing_history.csv``: one row per round, the reward ROAD
+would have seen had it pulled ``m`` all run long) and writes per cell:
+
+- each arm's mean reward per round and the rounds it pooled;
+- ``sigma``: the standard deviation of one round's reward, pooled over the arms;
+- ``gap_best_next`` and ``gap_best_worst``: the best arm's mean minus the second best's and the worst's;
+- ``rounds_needed_best_next`` (and ``..._best_worst``): the pulls of each of two arms at which the difference of
+  their mean rewards is twice its standard error, ``8 sigma^2 / gap^2``;
+- ``road_rounds``: the mean number of rounds per run of the cell's ROAD rows (``road:bonus=paper``,
+  ``road:bonus=ucb1``), and ``road_rounds_per_arm`` that divided by the 5 arms.
+
+A fixed ratio's rewards are a stand-in: in a ROAD run the arms share one policy, so an arm's reward also depends
+on what the others did. And the gap between the best of five estimated means and the next is biased upwards (the
+best is chosen on the same data), so ``rounds_needed`` errs on the low side.
+"""
+
+import argparse
+import csv
+import glob
+import os
+
+import numpy as np
+import yaml
+
+ARMS = (0.1, 0.2, 0.3, 0.4, 0.5)
+ROAD_ROWS = ("road_bonus=paper", "road_bonus=ucb1")
+
+
+def round_rewards(run: str) -> list[float]:
+    """:return: the reward of each round of a run (``mixing_history.csv``)"""
+    with open(os.path.join(run, "mixing_history.csv"), newline="") as file:
+        return [float(row["reward"]) for row in csv.DictReader(file)]
+
+
+def finished_runs(method_folder: str) -> list[str]:
+    """:return: the seed folders (``sN``) under a method's folder that finished (have a ``summary.yml``)"""
+    runs = sorted(glob.glob(os.path.join(method_folder, "s*")))
+    return [run for run in runs if os.path.isfile(os.path.join(run, "summary.yml"))]
+
+
+def rounds_needed(sigma: float, gap: float) -> float:
+    """:return: the pulls per arm at which a difference ``gap`` of two means is twice its standard error"""
+    return 8.0 * sigma**2 / gap**2 if gap > 0 else float("inf")
+
+
+def cell_row(folder: str, task: str, backbone: str, cell: str) -> "dict | None":
+    """:return: the row of one (folder, task, backbone), or ``None`` when an arm has no finished fixed run"""
+    rewards = {}
+    for m in ARMS:
+        runs = finished_runs(os.path.join(cell, f"fixed_{m}"))
+        if not runs:
+            return None
+        rewards[m] = np.concatenate([round_rewards(run) for run in runs])
+    means = {m: float(np.mean(values)) for m, values in rewards.items()}
+    # pooled within-arm standard deviation of one round's reward
+    squares = sum(float(((values - means[m]) ** 2).sum()) for m, values in rewards.items())
+    sigma = float(np.sqrt(squares / sum(len(values) - 1 for values in rewards.values())))
+    ordered = sorted(means.values(), reverse=True)
+    road = [len(round_rewards(run)) for row in ROAD_ROWS for run in finished_runs(os.path.join(cell, row))]
+    road_rounds = float(np.mean(road)) if road else float("nan")
+    row = {"runs": os.path.basename(os.path.normpath(folder)), "task": task, "backbone": backbone}
+    for m in ARMS:
+        row[f"mean_{m}"] = round(means[m], 4)
+        row[f"rounds_{m}"] = len(rewards[m])
+    row.update(
+        sigma=round(sigma, 4),
+        best_arm=max(means, key=means.get),
+        gap_best_next=round(ordered[0] - ordered[1], 4),
+        gap_best_worst=round(ordered[0] - ordered[-1], 4),
+        rounds_needed_best_next=round(rounds_needed(sigma, ordered[0] - ordered[1]), 1),
+        rounds_needed_best_worst=round(rounds_needed(sigma, ordered[0] - ordered[-1]), 1),
+        road_rounds=round(road_rounds, 1),
+        road_rounds_per_arm=round(road_rounds / len(ARMS), 1),
+    )
+    return row
+
+
+def main(argv: "list[str] | None" = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--runs", nargs="+", required=True, help="run_study.py --out folders")
+    parser.add_argument("--out", default=None, help="CSV file to write (default: print only)")
+    args = parser.parse_args(argv)
+    rows = []
+    for folder in args.runs:
+        if not os.path.isdir(os.path.join(folder, "finetune")):
+            parser.error(f"{folder} has no finetune/ folder: pass run_study.py --out folders (e.g. runs/study).")
+        for cell in sorted(glob.glob(os.path.join(folder, "finetune", "*", "*"))):
+            task, backbone = cell.split(os.sep)[-2:]
+            config = os.path.join(cell, "fixed_0.1", "s0", "config.yml")
+            if os.path.isfile(config):
+                with open(config) as file:
+                    task = (yaml.safe_load(file) or {}).get("task", task)
+            row = cell_row(folder, task, backbone, cell)
+            if row is not None:
+                rows.append(row)
+    if not rows:
+        parser.error("No cell with finished runs of fixed:0.1 ... fixed:0.5 in the given folders.")
+    for row in rows:
+        print(
+            f"{row['runs']:8s} {row['task']:26s} {row['backbone']:6s} means "
+            + " ".join(f"{row[f'mean_{m}']:.3f}" for m in ARMS)
+            + f"  sigma {row['sigma']:.3f}  gap {row['gap_best_next']:.3f}/{row['gap_best_worst']:.3f}"
+            + f"  needed {row['rounds_needed_best_next']:.0f}/{row['rounds_needed_best_worst']:.0f}"
+            + f"  ROAD per arm {row['road_rounds_per_arm']}"
+        )
+    if args.out:
+        with open(args.out, "w", newline="") as file:
+            writer = csv.DictWriter(file, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
