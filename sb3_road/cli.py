@@ -18,6 +18,7 @@ import argparse
 import os
 import sys
 import traceback
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -204,6 +205,12 @@ def _add_plot_parser(subparsers: argparse._SubParsersAction) -> None:
         help="count each (task, algorithm) pair as a task, 'TASK (ALGO)', and name methods without the algorithm: "
         "an aggregate over CQL's and Cal-QL's runs then has one row per method",
     )
+    parser.add_argument(
+        "--include-unfinished",
+        action="store_true",
+        help="also draw runs that have not finished (RUNNING marker), their last evaluation as their final score; "
+        "by default they are left out with a warning",
+    )
     parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     parser.set_defaults(handler=_run_plot)
 
@@ -211,7 +218,18 @@ def _add_plot_parser(subparsers: argparse._SubParsersAction) -> None:
 def _run_plot(args: argparse.Namespace) -> int:
     from sb3_road.plots import plot
 
-    csv_path = plot(args.runs, args.out, kind=args.kind, reps=args.reps, tasks_by_algo=args.tasks_by_algo)
+    with warnings.catch_warnings(record=True) as caught:  # shown as one plain line each, without the source line
+        warnings.simplefilter("always")
+        csv_path = plot(
+            args.runs,
+            args.out,
+            kind=args.kind,
+            reps=args.reps,
+            tasks_by_algo=args.tasks_by_algo,
+            include_unfinished=args.include_unfinished,
+        )
+    for warning in caught:
+        print(f"warning: {warning.message}", file=sys.stderr)
     print(f"wrote {args.out} and {csv_path}")
     return 0
 

@@ -28,6 +28,8 @@ import yaml
 PLOT_KINDS = ("curves", "mixing", "pulls", "sensitivity", "aggregate", "fixed-average")
 STEP_KEY = "time/total_timesteps"
 SCORE_KEY = "eval/normalized_score"
+#: The marker of a run that has not finished (:data:`sb3_road.training.RUNNING`, not imported: it loads torch).
+RUNNING = "RUNNING"
 
 
 @dataclass
@@ -137,9 +139,16 @@ def load_run(path: str) -> Run:
     return run
 
 
-def find_runs(patterns: list[str]) -> list[Run]:
+def is_unfinished(path: str) -> bool:
+    """:return: whether the run folder ``path`` is still running or was killed (it has the ``RUNNING`` marker)"""
+    return os.path.isfile(os.path.join(path, RUNNING))
+
+
+def find_runs(patterns: list[str], include_unfinished: bool = False) -> list[Run]:
     """
     :param patterns: run folders, globs, or folders that hold run folders (searched recursively)
+    :param include_unfinished: also read runs that have not finished (``RUNNING`` marker); by default they are
+        left out with a warning, since their last evaluation would count as their final score
     :return: the runs, sorted by path
     """
     paths: set[str] = set()
@@ -156,6 +165,21 @@ def find_runs(patterns: list[str]) -> list[Run]:
                         paths.add(os.path.normpath(root))
     if not paths:
         raise ValueError(f"No run folders (config.yml + progress.csv) found in {', '.join(patterns)}.")
+    unfinished = sorted(path for path in paths if is_unfinished(path))
+    if unfinished and not include_unfinished:
+        if len(unfinished) == len(paths):
+            raise ValueError(
+                f"Every run found ({len(paths)}) is unfinished (it has a {RUNNING} marker: still running, or killed; "
+                "`sb3-road train --resume RUN` finishes a killed one). Wait for them, or pass --include-unfinished "
+                "to plot them as they are."
+            )
+        shown = ", ".join(unfinished[:3]) + (f" and {len(unfinished) - 3} more" if len(unfinished) > 3 else "")
+        warnings.warn(
+            f"Left out {len(unfinished)} unfinished run(s) ({RUNNING} marker: still running, or killed): {shown}. "
+            "Pass --include-unfinished to plot them as they are.",
+            stacklevel=2,
+        )
+        paths -= set(unfinished)
     return [load_run(path) for path in sorted(paths)]
 
 
@@ -693,7 +717,14 @@ PLOTTERS = {
 }
 
 
-def plot(patterns: list[str], out: str, kind: str = "curves", reps: int = 2000, tasks_by_algo: bool = False) -> str:
+def plot(
+    patterns: list[str],
+    out: str,
+    kind: str = "curves",
+    reps: int = 2000,
+    tasks_by_algo: bool = False,
+    include_unfinished: bool = False,
+) -> str:
     """
     Draw one of :data:`PLOT_KINDS` from run folders.
 
@@ -704,11 +735,13 @@ def plot(patterns: list[str], out: str, kind: str = "curves", reps: int = 2000, 
     :param tasks_by_algo: count each (task, algorithm) pair as a task, ``"TASK (ALGO)"``, and name the methods
         without the algorithm: ``aggregate`` and ``fixed-average`` then pool, say, Cal-QL's and CQL's runs of
         ``road`` into one row over all the pairs
+    :param include_unfinished: also draw runs that have not finished (``RUNNING`` marker), their last evaluation
+        counting as their final score; by default they are left out with a warning
     :return: the path of the CSV with the numbers behind the figure
     """
     if kind not in PLOTTERS:
         raise ValueError(f"Unknown plot kind {kind!r}; choose one of {', '.join(PLOT_KINDS)}.")
-    runs = find_runs(patterns)
+    runs = find_runs(patterns, include_unfinished=include_unfinished)
     for run in runs:
         run.algo_in_task = tasks_by_algo
     directory = os.path.dirname(os.path.abspath(out))

@@ -35,6 +35,7 @@ import shutil
 import socket
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -787,7 +788,11 @@ def draw_figures(out: str, stream: Any) -> list[str]:
     for kind in ("curves", "aggregate"):
         figure = os.path.join(out, "figures", f"{kind}.png")
         try:
-            plot([os.path.join(out, "runs")], figure, kind=kind)
+            with warnings.catch_warnings(record=True) as caught:  # unfinished trials, left out of the figures
+                warnings.simplefilter("always")
+                plot([os.path.join(out, "runs")], figure, kind=kind)
+            for warning in caught:
+                print(f"{kind} figure: {warning.message}", file=stream)
             written.append(figure)
         except (ImportError, ValueError) as error:
             print(f"no {kind} figure: {' '.join(str(error).split())}", file=stream)

@@ -253,6 +253,25 @@ def test_bad_input(tmp_path):
         plots.plot([str(tmp_path)], str(tmp_path / "x.png"), kind="aggregate")
 
 
+def test_unfinished_runs_are_left_out_unless_asked_for(tmp_path):
+    from sb3_road.training import RUNNING
+
+    assert plots.RUNNING == RUNNING  # the marker that `sb3-road train` writes
+    write_run(tmp_path, "done", mixing="road:c=1", evals=[(0, 0.2), (10, 0.8)])
+    live = write_run(tmp_path, "live", mixing="road:c=1", seed=1, evals=[(0, 0.2)])
+    with open(os.path.join(live, RUNNING), "w") as file:
+        file.write("pid 1\n")
+    out = str(tmp_path / "fig" / "s.png")
+    with pytest.warns(UserWarning, match=r"Left out 1 unfinished run\(s\).*live.*--include-unfinished"):
+        csv_path = plots.plot([str(tmp_path)], out, kind="sensitivity")
+    (row,) = read_csv(csv_path)
+    assert (row["n_seeds"], float(row["mean"])) == ("1", 0.8)  # the live run's 0.2 would have made it 0.5
+    (row,) = read_csv(plots.plot([str(tmp_path)], out, kind="sensitivity", include_unfinished=True))
+    assert (row["n_seeds"], float(row["mean"])) == ("2", 0.5)
+    with pytest.raises(ValueError, match=r"Every run found \(1\) is unfinished.*--include-unfinished"):
+        plots.plot([live], out)
+
+
 def test_import_is_light():
     import subprocess
     import sys
