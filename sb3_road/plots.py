@@ -699,7 +699,7 @@ def plot_fixed_average(runs: list[Run], out: str) -> str:
     colours = ["tab:grey" if "fixed:" in row[0] else "tab:blue" for row in rows]
     axis.bar(range(len(rows)), [row[1] for row in rows], yerr=[row[2] for row in rows], capsize=3, color=colours)
     axis.set_xticks(range(len(rows)), [row[0] for row in rows], rotation=45, ha="right")
-    axis.set_ylabel(f"final normalized score, mean over {rows[0][4]} task(s)")
+    axis.set_ylabel(f"final normalized score,\nmean over {rows[0][4]} task(s)")  # two lines: one is taller than the axes
     axis.set_title("fixed ratios (grey) against the others")
     _save(figure, out)
     csv_path = csv_path_for(out)
