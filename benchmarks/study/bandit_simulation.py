@@ -15,7 +15,12 @@ against always pulling it.
     python benchmarks/study/bandit_simulation.py --specs road:bonus=paper:c=0.1 road:bonus=ucb1:c=0.1 ... \
         --out benchmarks/study/results/bandit_simulation_c.json
 
-The arm probabilities are an assumption (a gap of 0.1 between the best arm and the next), not a measurement.
+The default arm probabilities are an assumption (a gap of 0.1 between the best arm and the next), not a
+measurement. ``--success`` takes measured ones instead, e.g. the arms' mean reward per round in the fixed-ratio runs
+of one study cell (``arm_gaps.py``, ``results/arm_gaps.csv``):
+
+    python benchmarks/study/bandit_simulation.py --success 0.304 0.361 0.440 0.506 0.524 --rounds 15 1000 \
+        --out benchmarks/study/results/bandit_simulation_calql_large_arms.json
 """
 
 import argparse
@@ -76,6 +81,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"--specs {spec!r} is not a bandit over the arms {ARMS}; give a strategy with those arms (road, uniform, ...)"
             )
     success = np.asarray(args.success)
+    if np.any((success < 0) | (success > 1)):
+        parser.error(f"--success {' '.join(map(str, args.success))}: each arm's success is a probability, in [0, 1].")
     start = time.time()
     rows = []
     for rounds in args.rounds:
