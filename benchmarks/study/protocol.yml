@@ -73,6 +73,9 @@ grid:
   - {tasks: [pointmaze-medium-diverse, pointmaze-large-diverse, door-cloned], backbones: [calql], methods: sensitivity}
   - {tasks: [pointmaze-medium-diverse, pointmaze-large-diverse, door-cloned], backbones: [calql], methods: balanced_replay}
   - {tasks: [pointmaze-large-diverse], backbones: [cql], methods: arms}
+  # the sensitivity's second task as run (session 8): CQL on PointMaze medium, whose pre-trained models and both c = 1 rows
+  # were on disk (runs/study5); Cal-QL PointMaze medium's pre-training was gone and would have cost 15 more runs
+  - {tasks: [pointmaze-medium-diverse], backbones: [cql], methods: sensitivity}
   # Appendix G's tasks are the HalfCheetah ones; at the cpu preset's 10,000 online steps (10 episodes) their scores
   # did not move with or without PEX (study README), so the CPU grid runs PEX on the two PointMaze diverse tasks,
   # where CQL fine-tuning moves, and leaves HalfCheetah to the paper preset
