@@ -176,6 +176,9 @@ def test_arm_gaps_against_rewards_worked_by_hand(arm_gaps, tmp_path, capsys):
     def run(method, seed, rewards, finished=True):
         folder = cell / method / f"s{seed}"
         folder.mkdir(parents=True)
+        # the task is named by the run's config.yml, not by its folder
+        (folder / "config.yml").write_text(f"task: pointmaze-tiny\nseed: {seed}\nmixing: {method}\n")
+        (folder / "progress.csv").write_text("time/total_timesteps,eval/normalized_score\n10,0.5\n")
         (folder / "mixing_history.csv").write_text(
             "step,m,reward\n" + "".join(f"{i},0.3,{r}\n" for i, r in enumerate(rewards))
         )
@@ -194,6 +197,7 @@ def test_arm_gaps_against_rewards_worked_by_hand(arm_gaps, tmp_path, capsys):
         (row,) = list(csv.DictReader(file))
     # means 0.5, 0.5, 0.5, 1.0, 0.0 (arm 0.2 pools its two seeds); squared deviations 0.5 + 0.5 + 0.5 + 0 + 0 over
     # 5 degrees of freedom (2 rounds per arm, less one each), so sigma^2 = 1.5 / 5 = 0.3
+    assert (row["task"], row["backbone"]) == ("pointmaze-tiny", "calql")
     assert [float(row[f"mean_{m}"]) for m in ("0.1", "0.2", "0.3", "0.4", "0.5")] == [0.5, 0.5, 0.5, 1.0, 0.0]
     assert row["rounds_0.5"] == "2"
     assert float(row["sigma"]) == pytest.approx(0.3**0.5, abs=1e-4)

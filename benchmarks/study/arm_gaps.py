@@ -27,22 +27,22 @@ import glob
 import os
 
 import numpy as np
-import yaml
+
+from sb3_road.plots import Run, is_run_dir, load_run
 
 ARMS = (0.1, 0.2, 0.3, 0.4, 0.5)
 ROAD_ROWS = ("road_bonus=paper", "road_bonus=ucb1")
 
 
-def round_rewards(run: str) -> list[float]:
-    """:return: the reward of each round of a run (``mixing_history.csv``)"""
-    with open(os.path.join(run, "mixing_history.csv"), newline="") as file:
-        return [float(row["reward"]) for row in csv.DictReader(file)]
+def finished_runs(method_folder: str) -> list[Run]:
+    """:return: the runs of the seed folders (``sN``) under a method's folder that finished (have a ``summary.yml``)"""
+    folders = sorted(glob.glob(os.path.join(method_folder, "s*")))
+    return [load_run(run) for run in folders if is_run_dir(run) and os.path.isfile(os.path.join(run, "summary.yml"))]
 
 
-def finished_runs(method_folder: str) -> list[str]:
-    """:return: the seed folders (``sN``) under a method's folder that finished (have a ``summary.yml``)"""
-    runs = sorted(glob.glob(os.path.join(method_folder, "s*")))
-    return [run for run in runs if os.path.isfile(os.path.join(run, "summary.yml"))]
+def round_rewards(run: Run) -> np.ndarray:
+    """:return: the reward of each round of a run (its ``mixing_history.csv``)"""
+    return run.mixing_history[2]
 
 
 def rounds_needed(sigma: float, gap: float) -> float:
@@ -50,14 +50,15 @@ def rounds_needed(sigma: float, gap: float) -> float:
     return 8.0 * sigma**2 / gap**2 if gap > 0 else float("inf")
 
 
-def cell_row(folder: str, task: str, backbone: str, cell: str) -> "dict | None":
+def cell_row(folder: str, backbone: str, cell: str) -> "dict | None":
     """:return: the row of one (folder, task, backbone), or ``None`` when an arm has no finished fixed run"""
-    rewards = {}
+    rewards, tasks = {}, set()
     for m in ARMS:
         runs = finished_runs(os.path.join(cell, f"fixed_{m}"))
         if not runs:
             return None
         rewards[m] = np.concatenate([round_rewards(run) for run in runs])
+        tasks.update(run.task for run in runs)
     means = {m: float(np.mean(values)) for m, values in rewards.items()}
     # pooled within-arm standard deviation of one round's reward
     squares = sum(float(((values - means[m]) ** 2).sum()) for m, values in rewards.items())
@@ -65,7 +66,7 @@ def cell_row(folder: str, task: str, backbone: str, cell: str) -> "dict | None":
     ordered = sorted(means.values(), reverse=True)
     road = [len(round_rewards(run)) for row in ROAD_ROWS for run in finished_runs(os.path.join(cell, row))]
     road_rounds = float(np.mean(road)) if road else float("nan")
-    row = {"runs": os.path.basename(os.path.normpath(folder)), "task": task, "backbone": backbone}
+    row = {"runs": os.path.basename(os.path.normpath(folder)), "task": "/".join(sorted(tasks)), "backbone": backbone}
     for m in ARMS:
         row[f"mean_{m}"] = round(means[m], 4)
         row[f"rounds_{m}"] = len(rewards[m])
@@ -92,12 +93,7 @@ def main(argv: "list[str] | None" = None) -> int:
         if not os.path.isdir(os.path.join(folder, "finetune")):
             parser.error(f"{folder} has no finetune/ folder: pass run_study.py --out folders (e.g. runs/study).")
         for cell in sorted(glob.glob(os.path.join(folder, "finetune", "*", "*"))):
-            task, backbone = cell.split(os.sep)[-2:]
-            config = os.path.join(cell, "fixed_0.1", "s0", "config.yml")
-            if os.path.isfile(config):
-                with open(config) as file:
-                    task = (yaml.safe_load(file) or {}).get("task", task)
-            row = cell_row(folder, task, backbone, cell)
+            row = cell_row(folder, os.path.basename(cell), cell)
             if row is not None:
                 rows.append(row)
     if not rows:
