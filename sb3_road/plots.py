@@ -407,6 +407,26 @@ def pull_statistics(runs: list[Run]) -> list[list[Any]]:
     return rows
 
 
+def pull_bar_layout(rows: list[list[Any]]) -> tuple[list[float], dict[str, tuple[np.ndarray, float, np.ndarray, np.ndarray]]]:
+    """
+    Where the bars of one panel of :func:`plot_pulls` stand: one slot per arm of any method in the panel, so that
+    methods with different arm sets (``road`` and ``road:arms=0.1,0.3,0.5,0.7,0.9``) put each bar over its own arm.
+
+    :param rows: the rows of :func:`pull_statistics` for one task
+    :return: the arms in slot order, and per method the bars' x positions, their width, shares and standard deviations
+    """
+    arms = sorted({float(row[2]) for row in rows})
+    slot = {arm: index for index, arm in enumerate(arms)}
+    methods = sorted({row[1] for row in rows})
+    width = 0.8 / max(len(methods), 1)
+    bars = {}
+    for index, method in enumerate(methods):
+        data = np.array([row[2:5] for row in rows if row[1] == method], dtype=np.float64)
+        positions = np.array([slot[float(arm)] for arm in data[:, 0]]) + (index - (len(methods) - 1) / 2) * width
+        bars[method] = (positions, width, data[:, 1], data[:, 2])
+    return arms, bars
+
+
 def plot_pulls(runs: list[Run], out: str) -> str:
     """
     Bars of the share of pulls per arm at the end of training, one group per method.
@@ -421,14 +441,12 @@ def plot_pulls(runs: list[Run], out: str) -> str:
     tasks = sorted({row[0] for row in rows})
     figure, axes = _figure(len(tasks))
     for axis, task in zip(axes, tasks, strict=True):
-        methods = sorted({row[1] for row in rows if row[0] == task})
-        width = 0.8 / len(methods)
-        for index, method in enumerate(methods):
-            data = np.array([row[2:5] for row in rows if row[0] == task and row[1] == method], dtype=np.float64)
-            positions = np.arange(len(data)) + (index - (len(methods) - 1) / 2) * width
-            axis.bar(positions, data[:, 1], width, yerr=data[:, 2], capsize=2, label=method)
-            axis.set_xticks(np.arange(len(data)), [f"{arm:g}" for arm in data[:, 0]])
-        axis.axhline(1 / max(len({row[2] for row in rows if row[0] == task}), 1), color="grey", linestyle="--", linewidth=1)
+        arms, bars = pull_bar_layout([row for row in rows if row[0] == task])
+        for method, (positions, width, shares, stds) in bars.items():
+            axis.bar(positions, shares, width, yerr=stds, capsize=2, label=method)
+        axis.set_xticks(np.arange(len(arms)), [f"{arm:g}" for arm in arms])
+        for n_arms in sorted({len(positions) for positions, *_ in bars.values()}):
+            axis.axhline(1 / n_arms, color="grey", linestyle="--", linewidth=1, label=f"uniform over {n_arms} arms")
         axis.set_title(task)
         axis.set_xlabel("arm (mixing ratio m)")
         axis.set_ylabel("share of pulls")

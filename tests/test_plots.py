@@ -204,6 +204,24 @@ def test_pulls(tmp_path):
     assert {r["n_seeds"] for r in rows} == {"2"}
 
 
+def test_pulls_with_different_arm_sets(tmp_path):
+    # each bar stands over its own arm: road's 0.2 and road:arms=...'s 0.3 share no slot, 0.1 is common to both
+    write_run(tmp_path, "a", seed=0, history=[(10, 0.1, 0.0), (20, 0.2, 1.0), (30, 0.2, 0.0), (40, 0.1, 1.0)])
+    write_run(tmp_path, "b", mixing="road:arms=0.1,0.3", seed=0, history=[(10, 0.1, 0.0), (20, 0.3, 1.0), (30, 0.3, 0.0)])
+    rows = plots.pull_statistics(plots.find_runs([str(tmp_path / "*")]))
+    arms, bars = plots.pull_bar_layout(rows)
+    assert arms == pytest.approx([0.1, 0.2, 0.3])
+    assert list(bars) == ["road", "road:arms=0.1,0.3"]
+    (pos_a, width, shares_a, _), (pos_b, _, shares_b, _) = bars["road"], bars["road:arms=0.1,0.3"]
+    assert width == pytest.approx(0.4)
+    assert pos_a == pytest.approx([0 - 0.2, 1 - 0.2])  # arms 0.1 and 0.2, left of each slot's centre
+    assert pos_b == pytest.approx([0 + 0.2, 2 + 0.2])  # arms 0.1 and 0.3: the third slot, not the second
+    assert shares_a == pytest.approx([0.5, 0.5])
+    assert shares_b == pytest.approx([1 / 3, 2 / 3])
+    plots.plot([str(tmp_path / "*")], str(tmp_path / "p.png"), kind="pulls")
+    assert os.path.getsize(tmp_path / "p.png") > 1000
+
+
 def test_fixed_average(tmp_path):
     # per seed, the mean over the two tasks; then mean and standard error over seeds
     finals = {("A-v0", 0): (0.2, 0.6), ("A-v0", 1): (0.4, 0.8), ("B-v0", 0): (0.0, 1.0), ("B-v0", 1): (0.2, 0.6)}
