@@ -47,6 +47,7 @@ def test_list(capsys):
 FAST_TASKS = [
     ("pointmaze-umaze-diverse", 400),
     ("pointmaze-medium-play", 300),
+    ("pointmaze-large-play-evalgoal", 300),
     ("door-human", 300),
     ("door-expert", 300),
     ("pen-cloned", 300),
@@ -128,6 +129,33 @@ def test_collect_seed_changes_data():
     other = COLLECT_TASKS["pointmaze-umaze-diverse"].build(200, 1, None, None)
     np.testing.assert_array_equal(first.episodes[0].actions, again.episodes[0].actions)
     assert not np.array_equal(first.episodes[0].actions, other.episodes[0].actions)
+
+
+def test_evalgoal_play_rewards_the_evaluation_goal():
+    from sb3_road.envs.maze import EVAL_CELLS, GOAL_RADIUS, make_maze_env
+
+    play = COLLECT_TASKS["pointmaze-umaze-play"].build(600, 0, None, None)
+    relabeled = COLLECT_TASKS["pointmaze-umaze-play-evalgoal"].build(600, 0, None, None)
+    maze = make_maze_env("point", "umaze").unwrapped.maze
+    eval_goal = maze.cell_rowcol_to_xy(np.array(EVAL_CELLS["umaze"][1]))
+    assert len(play.episodes) == len(relabeled.episodes) == 2
+    for before, after in zip(play.episodes, relabeled.episodes, strict=True):
+        # the same behaviour: states and actions
+        np.testing.assert_array_equal(before.actions, after.actions)
+        np.testing.assert_array_equal(before.observations["achieved_goal"], after.observations["achieved_goal"])
+        np.testing.assert_array_equal(before.observations["observation"], after.observations["observation"])
+        # one evaluation goal per episode, inside the evaluation cell's +-0.25-cell noise
+        goals = after.observations["desired_goal"]
+        np.testing.assert_array_equal(goals, np.repeat(goals[:1], len(goals), axis=0))
+        assert np.all(np.abs(goals[0] - eval_goal) <= 0.25 * maze.maze_size_scaling)
+        assert not np.allclose(before.observations["desired_goal"], goals)
+        # rewarded where the next state is within the goal radius of it, whatever the controller's goal
+        distance = np.linalg.norm(after.observations["achieved_goal"][1:] - goals[0], axis=1)
+        np.testing.assert_array_equal(after.rewards, (distance <= GOAL_RADIUS).astype(np.float64))
+        assert after.success == bool(after.rewards.any())
+    # seed 0's first episode passes through the evaluation goal; the play data's own rewards are elsewhere
+    assert relabeled.episodes[0].rewards.sum() > 0 and relabeled.episodes[1].rewards.sum() == 0
+    assert "evaluation goal" in relabeled.description
 
 
 def test_collect_loads_through_offline_dataset(data_dir):

@@ -109,6 +109,19 @@ def _cell_goal(env: Any, cell: tuple[int, int]) -> np.ndarray:
     return unwrapped.add_xy_position_noise(unwrapped.maze.cell_rowcol_to_xy(np.array(cell)).astype(np.float64))
 
 
+def _relabel_to_goal(observations: list[dict], goal: np.ndarray, radius: float) -> tuple[list[dict], list[float]]:
+    """
+    :param observations: an episode's Dict observations, ``T + 1`` of them
+    :param goal: the goal every observation's ``desired_goal`` becomes
+    :param radius: distance of ``achieved_goal`` to the goal within which a step is rewarded
+    :return: the new observations, and the ``T`` rewards (1 where the next observation is within ``radius``)
+    """
+    goal = np.asarray(goal, dtype=observations[0]["desired_goal"].dtype)
+    relabeled = [{**obs, "desired_goal": goal.copy()} for obs in observations]
+    rewards = [float(np.linalg.norm(obs["achieved_goal"] - goal) <= radius) for obs in observations[1:]]
+    return relabeled, rewards
+
+
 def collect_pointmaze(
     maze: str,
     num_steps: int,
@@ -116,6 +129,7 @@ def collect_pointmaze(
     variant: str = "diverse",
     action_noise: float = 0.5,
     progress: Any = None,
+    reward_goal: str = "current",
 ) -> tuple[list[Episode], Any]:
     """
     Drive the waypoint controller in a PointMaze with random starts. Each time the goal is reached a new goal
@@ -123,18 +137,27 @@ def collect_pointmaze(
     the sparse reward is 1 within 0.45 of the current goal; episodes are cut (truncated, never terminated)
     after the maze's episode length, as in Minari's D4RL pointmaze datasets.
 
+    With ``reward_goal="eval"`` the behaviour is the same (the same episodes of states and actions for the same
+    seed), but every observation's ``desired_goal`` is the evaluation goal (one draw per episode, with the
+    evaluation environment's +-0.25-cell noise) and the reward is 1 within 0.45 of it, as in D4RL's AntMaze,
+    whose observations hold no goal and whose rewards mark the fixed evaluation goal whatever goal the data's
+    controller was driving to. The "play" data then reach that goal only in passing.
+
     :param maze: ``"umaze"``, ``"medium"`` or ``"large"``
     :param num_steps: total number of transitions
     :param seed: seed of the environment and the action noise
     :param variant: ``"diverse"`` or ``"play"``
     :param action_noise: standard deviation of the Gaussian action noise
     :param progress: callable ``progress(n)`` told of each ``n`` new steps, or None
+    :param reward_goal: ``"current"`` (the goal the controller drives to) or ``"eval"`` (the evaluation goal)
     :return: the episodes, and the environment (for its spaces)
     """
-    from sb3_road.envs.maze import EVAL_CELLS, MAX_EPISODE_STEPS, maze_layout, make_maze_env
+    from sb3_road.envs.maze import EVAL_CELLS, GOAL_RADIUS, MAX_EPISODE_STEPS, maze_layout, make_maze_env
 
     if variant not in ("diverse", "play"):
         raise ValueError(f"Unknown pointmaze variant {variant!r}: use 'diverse' or 'play'")
+    if reward_goal not in ("current", "eval"):
+        raise ValueError(f"Unknown reward_goal {reward_goal!r}: use 'current' or 'eval'")
     layout = maze_layout(maze)
     env = make_maze_env("point", maze, maze_map=layout, reward_type="sparse", continuing_task=True, reset_target=False)
     planner = QIterationPlanner(layout)
@@ -145,6 +168,9 @@ def collect_pointmaze(
     else:
         goal_cells = free_cells
     rng = np.random.default_rng(seed)
+    # the evaluation goals' noise has its own generator, so that the behaviour is that of reward_goal="current"
+    eval_goal_rng = np.random.default_rng([seed, 1])
+    eval_goal_xy = env.unwrapped.maze.cell_rowcol_to_xy(np.array(EVAL_CELLS[maze][1]))
     max_steps = MAX_EPISODE_STEPS["point"][maze]
     episodes: list[Episode] = []
     steps = 0
@@ -174,6 +200,9 @@ def collect_pointmaze(
                 env.unwrapped.goal = _cell_goal(env, choices[rng.integers(len(choices))])
                 env.unwrapped.update_target_site_pos()
             observations.append(obs)
+        if reward_goal == "eval":
+            noise = eval_goal_rng.uniform(-0.25, 0.25, size=2) * env.unwrapped.maze.maze_size_scaling
+            observations, rewards = _relabel_to_goal(observations, eval_goal_xy + noise, GOAL_RADIUS)
         truncations = [False] * length
         truncations[-1] = True
         episodes.append(

@@ -48,20 +48,29 @@ def _stats(episodes: list[Episode]) -> str:
     return f"{s['episodes']} episodes, {s['steps']} transitions, success rate {s['success_rate']:.3f}"
 
 
-def _pointmaze(maze: str, variant: str) -> Callable[..., BuiltDataset]:
+def _pointmaze(maze: str, variant: str, reward_goal: str = "current") -> Callable[..., BuiltDataset]:
     def build(steps: int, seed: int, data_dir: str | None, progress: Any) -> BuiltDataset:
         from sb3_road.datasets.maze import collect_pointmaze
         from sb3_road.envs import maze_env_id
 
-        episodes, env = collect_pointmaze(maze, steps, seed=seed, variant=variant, progress=progress)
+        episodes, env = collect_pointmaze(maze, steps, seed=seed, variant=variant, progress=progress, reward_goal=reward_goal)
         goals = (
             "uniformly random goals" if variant == "diverse" else "goals among a few hand-picked cells (never the eval goal)"
         )
+        if reward_goal == "eval":
+            reward = (
+                "sparse reward 1 within 0.45 of the evaluation goal, which is every observation's desired_goal (one "
+                "noisy draw per episode), whatever goal the controller drives to"
+            )
+            success = "the evaluation goal reached"
+        else:
+            reward = "sparse reward 1 within 0.45 of the current goal"
+            success = "at least one goal reached"
         description = (
             f"PointMaze {maze}, {variant}: Q-iteration planner over the maze cells gives waypoints, a PD controller "
             f"(p=10, d=-1) tracks them, Gaussian action noise 0.5; random starts, {goals}, a new goal each time one is "
-            "reached (sparse reward 1 within 0.45 of the current goal, no terminations, episodes truncated after "
-            f"the maze's episode length). Seed {seed}. {_stats(episodes)} (success: at least one goal reached). "
+            f"reached ({reward}, no terminations, episodes truncated after "
+            f"the maze's episode length). Seed {seed}. {_stats(episodes)} (success: {success}). "
             f"Observations are the PointMaze Dict; evaluate in {maze_env_id('point', maze)} (flattened). "
             "Reference scores 0/1: the normalized score is the success rate."
         )
@@ -244,6 +253,11 @@ def _all_tasks() -> dict[str, CollectTask]:
             CollectTask(f"pointmaze-{maze}-{variant}", _pointmaze(maze, variant), 200_000)
             for maze in ("umaze", "medium", "large")
             for variant in ("diverse", "play")
+        ),
+        # D4RL-style play: the same behaviour, rewards (and desired_goal) of the evaluation goal
+        *(
+            CollectTask(f"pointmaze-{maze}-play-evalgoal", _pointmaze(maze, "play", "eval"), 200_000)
+            for maze in ("umaze", "medium", "large")
         ),
         CollectTask("door-human", _door_human, 10_000, needs_data=True),
         *(CollectTask(f"{task}-expert", _expert(task), 20_000, needs_data=True) for task in ("door", "pen", "relocate")),
