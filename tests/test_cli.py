@@ -274,8 +274,15 @@ def test_console_script_ctrl_c_exits_130_and_can_be_resumed(tmp_path):
     out = tmp_path / "runs" / "interrupted"
     argv = ["train", "--env", "Pendulum-v1", "--dataset", dataset, "--mixing", "fixed:0.5", "--out", str(out)]
     argv += ["--offline-steps", "1000000", "--online-steps", "100", "--no-progress", *TINY]
+    # Ctrl-C in a terminal reaches a process whose SIGINT is at its default; a shell starts background jobs with it
+    # ignored, and Python then never raises KeyboardInterrupt, so the child gets the default whatever ran pytest
     process = subprocess.Popen(
-        [*_console_script(), *argv], env=_process_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        [*_console_script(), *argv],
+        env=_process_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         # pre-training has begun once the run folder holds the resolved config
