@@ -34,6 +34,10 @@ tasks:
   pointmaze-large-diverse: {env: sb3_road/PointMaze-Large-Eval-v0, dataset: sb3_road/pointmaze-large-diverse-v0, offline_steps: 7000}
   # the AntMaze-play stand-in: its goals are never the evaluation goal, so online exploration must find it
   pointmaze-medium-play: {env: sb3_road/PointMaze-Medium-Eval-v0, dataset: sb3_road/pointmaze-medium-play-v0}
+  # D4RL-style play (session 9): the same behaviour, rewards of the evaluation goal (docs/tasks.md). Not in the grid: at the cpu
+  # preset Cal-QL seed 0 scores 0.00 after 5,000 and 20,000 offline steps, and a fixed:0.5 pilot stays at 0.00 (study README)
+  pointmaze-medium-play-evalgoal: {env: sb3_road/PointMaze-Medium-Eval-v0, dataset: sb3_road/pointmaze-medium-play-evalgoal-v0}
+  pointmaze-large-play-evalgoal: {env: sb3_road/PointMaze-Large-Eval-v0, dataset: sb3_road/pointmaze-large-play-evalgoal-v0}
   door-cloned: {env: sb3_road/door-binary-v0, dataset: sb3_road/door-cloned-v0}
   relocate-cloned: {env: sb3_road/relocate-binary-v0, dataset: sb3_road/relocate-cloned-v0}
   pen-cloned: {env: sb3_road/pen-binary-v0, dataset: sb3_road/pen-cloned-v0}
