@@ -201,7 +201,8 @@ def collect_pointmaze(
                 env.unwrapped.update_target_site_pos()
             observations.append(obs)
         if reward_goal == "eval":
-            noise = eval_goal_rng.uniform(-0.25, 0.25, size=2) * env.unwrapped.maze.maze_size_scaling
+            spread = env.unwrapped.position_noise_range  # the evaluation environment's noise, in cells
+            noise = eval_goal_rng.uniform(-spread, spread, size=2) * env.unwrapped.maze.maze_size_scaling
             observations, rewards = _relabel_to_goal(observations, eval_goal_xy + noise, GOAL_RADIUS)
         truncations = [False] * length
         truncations[-1] = True
