@@ -209,3 +209,74 @@ def test_default_adam_is_fused_where_available_and_user_kwargs_win(point_env, po
     )
     assert not custom.critic.optimizer.defaults["fused"]
     assert custom.critic.optimizer.defaults["eps"] == 1e-5
+
+
+def _flush_supported() -> bool:
+    supported = th.set_flush_denormal(True)
+    th.set_flush_denormal(False)
+    return supported
+
+
+needs_flush = pytest.mark.skipif(not _flush_supported(), reason="this CPU cannot flush subnormal floats (no DAZ)")
+SUBNORMAL = 2.0**-140  # below fp32's smallest normal number, 2^-126
+
+
+@needs_flush
+def test_flushing_denormals_flushes_inside_and_restores_the_previous_mode():
+    from sb3_road.common.precision import flush_denormal_enabled, flushing_denormals, subnormal_count
+
+    values = th.tensor([SUBNORMAL, 1.0, 0.0, -SUBNORMAL, 2.0**-126])
+    assert subnormal_count(values) == 2 and not flush_denormal_enabled()
+    with flushing_denormals():
+        assert flush_denormal_enabled()
+        assert subnormal_count(values * 1.0) == 0 and (values * 1.0)[1] == 1.0
+    assert not flush_denormal_enabled() and subnormal_count(values * 1.0) == 2
+    with flushing_denormals(enabled=False):
+        assert not flush_denormal_enabled()
+    th.set_flush_denormal(True)  # a caller that flushes already keeps flushing after the block
+    try:
+        with flushing_denormals():
+            assert flush_denormal_enabled()
+        assert flush_denormal_enabled()
+    finally:
+        th.set_flush_denormal(False)
+
+
+class _ModeRecordingBuffer:
+    """A MixedReplayBuffer subclass's mixin: records at each sample() whether subnormals are flushed."""
+
+    modes: list
+
+    def sample(self, batch_size, env=None):
+        from sb3_road.common.precision import flush_denormal_enabled
+
+        self.modes.append(flush_denormal_enabled())
+        return super().sample(batch_size, env)
+
+
+@needs_flush
+@pytest.mark.parametrize("flush", [True, False])
+def test_gradient_steps_flush_subnormals_unless_turned_off(point_env, point_dataset, flush):
+    from sb3_road import MixedReplayBuffer
+    from sb3_road.common.precision import flush_denormal_enabled
+
+    class RecordingBuffer(_ModeRecordingBuffer, MixedReplayBuffer):
+        modes: list = []
+
+    RecordingBuffer.modes = []
+    model = _model(CalQL, point_env, point_dataset, replay_buffer_class=RecordingBuffer, flush_denormal=flush)
+    model.pretrain(3)
+    model.learn(40)  # online gradient steps too
+    assert len(RecordingBuffer.modes) > 3 and set(RecordingBuffer.modes) == {flush}
+    assert not flush_denormal_enabled()  # the caller's mode is back
+
+
+@needs_flush
+def test_critic_threads_follow_the_callers_flush_mode():
+    from sb3_road.common.precision import flush_denormal_enabled, flushing_denormals
+    from sb3_road.cql.policies import _map_members
+
+    with flushing_denormals():
+        assert _map_members(lambda member: flush_denormal_enabled(), 2, parallel=True) == [True, True]
+    # the same pool threads, now with a caller that does not flush
+    assert _map_members(lambda member: flush_denormal_enabled(), 2, parallel=True) == [False, False]

@@ -209,3 +209,29 @@ def test_arm_gaps_against_rewards_worked_by_hand(arm_gaps, tmp_path, capsys):
     with pytest.raises(SystemExit):
         arm_gaps.main(["--runs", str(tmp_path)])
     assert "has no finetune/ folder" in capsys.readouterr().err
+
+
+def test_a_tasks_own_params_replace_the_presets_for_that_task_only(run_study, tmp_path):
+    protocol, preset = run_study.load_protocol(os.path.join(ROOT, "benchmarks", "study", "protocol.yml"), "cpu")
+    grid = run_study.cells(protocol, ["door-cloned", "pointmaze-medium-diverse"], ["calql"], ["fixed:0.3"], [0])
+    jobs = run_study.make_jobs(protocol, preset, grid, str(tmp_path), "all")
+
+    def networks(job):
+        pairs = [job.args[i + 1] for i, arg in enumerate(job.args) if arg == "-p"]
+        values = [pair for pair in pairs if pair.startswith("policy_kwargs=")]
+        assert len(values) == 1, job.args  # one value, never two -p of the same key
+        return values[0]
+
+    by_task = {job.name.split()[1]: [] for job in jobs}
+    for job in jobs:
+        by_task[job.name.split()[1]].append(networks(job))
+    assert by_task["door-cloned"] == ["policy_kwargs=" + preset["task_params"]["door-cloned"]["policy_kwargs"]] * 2
+    assert by_task["pointmaze-medium-diverse"] == ["policy_kwargs=" + preset["params"]["policy_kwargs"]] * 2
+    assert "qf=[128, 128]" in by_task["door-cloned"][0] and "qf=[64, 64]" in by_task["pointmaze-medium-diverse"][0]
+
+    bad = yaml.safe_load(open(os.path.join(ROOT, "benchmarks", "study", "protocol.yml")))
+    bad["presets"]["cpu"]["task_params"] = {"door-clonned": {"cql_n_actions": 2}}
+    path = tmp_path / "bad.yml"
+    path.write_text(yaml.safe_dump(bad))
+    with pytest.raises(SystemExit, match=r"task_params names tasks that .* does not have: door-clonned"):
+        run_study.load_protocol(str(path), "cpu")

@@ -58,6 +58,9 @@ def load_protocol(path: str, preset: str) -> tuple[dict, dict]:
         protocol = yaml.safe_load(file)
     if preset not in protocol["presets"]:
         raise SystemExit(f"Unknown preset {preset!r}: use one of {', '.join(protocol['presets'])}.")
+    unknown = sorted(set(protocol["presets"][preset].get("task_params") or {}) - set(protocol["tasks"]))
+    if unknown:
+        raise SystemExit(f"Preset {preset!r}: task_params names tasks that {path} does not have: {', '.join(unknown)}.")
     return protocol, protocol["presets"][preset]
 
 
@@ -106,7 +109,9 @@ def base_args(protocol: dict, preset: dict, task: str, backbone: str, seed: int)
     offline_steps = spec.get("offline_steps", preset.get("offline_steps"))
     if offline_steps is not None:
         args += ["--offline-steps", str(offline_steps)]
-    for key, value in (preset.get("params") or {}).items():
+    # the preset's params, and on top of them its params for this task (a task that needs wider networks)
+    params = {**(preset.get("params") or {}), **((preset.get("task_params") or {}).get(task) or {})}
+    for key, value in params.items():
         args += ["-p", f"{key}={value}"]
     # the task's name in the run's config.yml, for `sb3-road plot` and sweeps (door-cloned and door-cloned-low
     # share one environment)

@@ -1,4 +1,10 @@
-"""Compute precision of the critic: bf16 where the hardware runs it natively, fp32 master weights and losses."""
+"""
+Compute precision of the critic: bf16 where the hardware runs it natively, fp32 master weights and losses; and the
+CPU's handling of subnormal floats during the gradient steps.
+"""
+
+import contextlib
+from collections.abc import Iterator
 
 import torch as th
 
@@ -53,3 +59,41 @@ def resolve_precision(precision: str, device: th.device) -> bool:
     if device.type == "cpu":
         return cpu_supports_bf16()
     return False
+
+
+# 2^-140 is subnormal in fp32 (the smallest normal number is 2^-126): multiplied by 1 it stays 2^-140, unless the
+# thread flushes subnormal numbers to zero
+_SUBNORMAL = 2.0**-140
+
+
+def flush_denormal_enabled() -> bool:
+    """Whether the calling thread flushes subnormal fp32 numbers to zero (``torch.set_flush_denormal``)."""
+    return th.tensor([_SUBNORMAL], dtype=th.float32).mul(1.0).item() == 0.0
+
+
+@contextlib.contextmanager
+def flushing_denormals(enabled: bool = True) -> Iterator[None]:
+    """
+    Flush subnormal floats to zero in the calling thread within the block, then restore the thread's previous mode.
+
+    On x86 CPUs an arithmetic operation with a subnormal operand (below 1.2e-38 in fp32) takes many times longer than
+    one with normal numbers. CQL's log-sum-exp over sampled actions makes such numbers as training goes on: the
+    softmax weights of the actions whose Q-values lie far below the largest are smaller than 1.2e-38, and the
+    critics' backward matmuls then run at a fraction of their speed (``benchmarks/denormals.py``). Flushing them to
+    zero changes no value above that range. The mode is per thread: threads started inside the block inherit it,
+    threads that already exist (PyTorch's intra-op pool when it has more than one thread) keep their own.
+
+    :param enabled: False leaves the mode as it is (the block runs unchanged)
+    """
+    switch = enabled and not flush_denormal_enabled() and th.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        if switch:
+            th.set_flush_denormal(False)
+
+
+def subnormal_count(tensor: th.Tensor) -> int:
+    """:return: the number of subnormal entries of a floating-point tensor (nonzero and below its smallest normal value)"""
+    magnitude = tensor.detach().abs()
+    return int(((magnitude > 0) & (magnitude < th.finfo(tensor.dtype).tiny)).sum())

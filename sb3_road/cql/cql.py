@@ -13,7 +13,7 @@ from stable_baselines3.sac import SAC
 from sb3_road.common.allocator import keep_freed_memory
 from sb3_road.common.buffers import MixedReplayBuffer
 from sb3_road.common.policy_expansion import PEX_BACKUPS, PolicyExpansion
-from sb3_road.common.precision import resolve_precision
+from sb3_road.common.precision import flushing_denormals, resolve_precision
 from sb3_road.common.progress import describe
 from sb3_road.common.progress import progress_bar as make_progress_bar
 from sb3_road.cql.policies import CQLActor, CQLPolicy, MlpPolicy
@@ -75,6 +75,10 @@ class CQL(SAC):
         ``learn(n)`` (rl-zoo3's) does pre-training then fine-tuning
     :param precision: ``"auto"`` (bf16 critic where the hardware has native bf16), ``"fp32"`` or ``"bf16"``;
         master weights, the output layer and all losses stay fp32
+    :param flush_denormal: on CPU, flush subnormal floats to zero during the gradient steps
+        (:func:`~sb3_road.common.precision.flushing_denormals`): the regulariser's log-sum-exp makes such numbers as
+        training goes on, and x86 CPUs compute on them many times slower (``benchmarks/denormals.py``); no value
+        above 1.2e-38 changes. The calling thread's previous mode is restored after each ``train()``
     :param policy_expansion: PEX (Zhang et al. 2023, :class:`~sb3_road.common.policy_expansion.PolicyExpansion`):
         when online learning starts, freeze the pre-trained policy, add a new one (freshly initialised) that the
         actor loss trains, and act with the two composed by the critic's Q-values
@@ -129,6 +133,7 @@ class CQL(SAC):
         reward_bias: float = 0.0,
         offline_steps: int = 0,
         precision: str = "auto",
+        flush_denormal: bool = True,
         policy_expansion: bool = False,
         pex_inv_temperature: float = 10.0,
         pex_backup: str = "composite",
@@ -193,6 +198,7 @@ class CQL(SAC):
         self.reward_bias = reward_bias
         self.offline_steps = offline_steps
         self.precision = precision
+        self.flush_denormal = bool(flush_denormal)
         self.policy_expansion = bool(policy_expansion)
         self.pex_inv_temperature = float(pex_inv_temperature)
         self.pex_backup = str(pex_backup)
@@ -305,6 +311,10 @@ class CQL(SAC):
         return difference, q_ood, bound_rate
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        with flushing_denormals(self.flush_denormal and self.device.type == "cpu"):
+            self._gradient_steps(gradient_steps, batch_size)
+
+    def _gradient_steps(self, gradient_steps: int, batch_size: int) -> None:
         self.policy.set_training_mode(True)
         self._update_learning_rates()
         n = self.cql_n_actions

@@ -16,6 +16,7 @@ from stable_baselines3.sac.policies import Actor, SACPolicy
 from torch import nn
 
 from sb3_road.common.policy_expansion import PolicyExpansion
+from sb3_road.common.precision import flush_denormal_enabled
 
 LOG_2 = math.log(2.0)
 
@@ -103,9 +104,12 @@ def _map_members(function: Callable[[int], Any], n_members: int, parallel: bool)
     # OpenMP thread count is per thread too, and a pool thread does not reliably follow the caller's (measured: one
     # of two kept 2 after torch.set_num_threads(1)): each task sets one thread, the caller's count in this mode
     grad_enabled = th.is_grad_enabled()
+    # so is the flushing of subnormal numbers (CQL.flush_denormal): the caller's, in each task
+    flush = flush_denormal_enabled()
 
     def run(member: int) -> Any:
         th.set_num_threads(1)
+        th.set_flush_denormal(flush)
         with th.set_grad_enabled(grad_enabled):
             return function(member)
 
