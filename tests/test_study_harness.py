@@ -227,7 +227,7 @@ def test_a_tasks_own_params_replace_the_presets_for_that_task_only(run_study, tm
         by_task[job.name.split()[1]].append(networks(job))
     assert by_task["door-cloned"] == ["policy_kwargs=" + preset["task_params"]["door-cloned"]["policy_kwargs"]] * 2
     assert by_task["pointmaze-medium-diverse"] == ["policy_kwargs=" + preset["params"]["policy_kwargs"]] * 2
-    assert "qf=[128, 128]" in by_task["door-cloned"][0] and "qf=[64, 64]" in by_task["pointmaze-medium-diverse"][0]
+    assert "qf=[256, 256]" in by_task["door-cloned"][0] and "qf=[64, 64]" in by_task["pointmaze-medium-diverse"][0]
 
     bad = yaml.safe_load(open(os.path.join(ROOT, "benchmarks", "study", "protocol.yml")))
     bad["presets"]["cpu"]["task_params"] = {"door-clonned": {"cql_n_actions": 2}}

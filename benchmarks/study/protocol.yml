@@ -17,12 +17,12 @@ presets:
     params:
       policy_kwargs: "dict(net_arch=dict(pi=[256, 256], qf=[64, 64]), orthogonal_init=True)"
       cql_n_actions: 4
-    # params for one task, on top of `params` (session 10): door-cloned scored 0.00 after 5,000 and 20,000 offline steps
-    # with Q 64-64, 0.10 with Q 128-128 (seed 0; study README), at about the same speed (the 256-256 policy dominates the
-    # step at these sizes)
+    # params for one task, on top of `params` (session 10). door-cloned, seed 0 after 5,000 offline steps: 0.00 with Q 64-64,
+    # 0.10 with Q 128-128 (seeds 1-4: 0.00; 20,000 steps: 0.00), 0.25 with Q 256-256 (affordable since CQL flushes subnormal
+    # numbers: about 10 steps/s here). None of them moved online in a fixed-ratio pilot (study README, tenth session)
     task_params:
       door-cloned:
-        policy_kwargs: "dict(net_arch=dict(pi=[256, 256], qf=[128, 128]), orthogonal_init=True)"
+        policy_kwargs: "dict(net_arch=dict(pi=[256, 256], qf=[256, 256]), orthogonal_init=True)"
   # the paper's scale (Appendix A/C; networks and step counts of zoo_configs/*.yml), for a GPU or a cluster
   paper:
     seeds: [0, 1, 2, 3]
