@@ -19,7 +19,7 @@ presets:
       cql_n_actions: 4
     # params for one task, on top of `params` (session 10). door-cloned, seed 0 after 5,000 offline steps: 0.00 with Q 64-64,
     # 0.10 with Q 128-128 (seeds 1-4: 0.00; 20,000 steps: 0.00), 0.25 with Q 256-256 (affordable since CQL flushes subnormal
-    # numbers: about 10 steps/s here). None of them moved online in a fixed-ratio pilot (study README, tenth session)
+    # numbers: about 10 steps/s here). After 5,000 steps none of them moved online in a fixed-ratio pilot (study README, tenth session)
     task_params:
       door-cloned:
         policy_kwargs: "dict(net_arch=dict(pi=[256, 256], qf=[256, 256]), orthogonal_init=True)"
@@ -44,7 +44,9 @@ tasks:
   # preset Cal-QL seed 0 scores 0.00 after 5,000 and 20,000 offline steps, and a fixed:0.5 pilot stays at 0.00 (study README)
   pointmaze-medium-play-evalgoal: {env: sb3_road/PointMaze-Medium-Eval-v0, dataset: sb3_road/pointmaze-medium-play-evalgoal-v0}
   pointmaze-large-play-evalgoal: {env: sb3_road/PointMaze-Large-Eval-v0, dataset: sb3_road/pointmaze-large-play-evalgoal-v0}
-  door-cloned: {env: sb3_road/door-binary-v0, dataset: sb3_road/door-cloned-v0}
+  # the authors' 20,000 offline steps (session 10): after 5,000 (Q 128-128 or 256-256) no fixed-ratio pilot moved online; after
+  # 20,000 (Q 256-256, the cpu preset's task_params) a fixed:0.5 pilot rose to 0.45 at step 4,000, then fell back to 0.00 (study README, tenth session)
+  door-cloned: {env: sb3_road/door-binary-v0, dataset: sb3_road/door-cloned-v0, offline_steps: 20000}
   relocate-cloned: {env: sb3_road/relocate-binary-v0, dataset: sb3_road/relocate-cloned-v0}
   pen-cloned: {env: sb3_road/pen-binary-v0, dataset: sb3_road/pen-cloned-v0}
   door-cloned-low: {env: sb3_road/door-binary-v0, dataset: sb3_road/door-cloned-low-v0}
