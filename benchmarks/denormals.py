@@ -7,8 +7,9 @@ the regulariser's log-sum-exp gives them softmax weights below 1.2e-38, the smal
 subnormal gradients enter the critics' backward matmuls, where x86 CPUs compute on them many times slower.
 Flushing them to zero changes nothing above that range.
 
-The benchmark pre-trains one Cal-QL model on a real dataset for ``--warmup`` steps, with the authors' Adroit settings
-and the study's CPU networks, saves it, and then, in ``--rounds`` rounds, reloads that state and times ``--steps``
+The benchmark pre-trains one Cal-QL model on a real dataset for ``--warmup`` steps, with the environment's entry of
+``zoo_configs/calql.yml`` (the authors' settings, as ``sb3-road train`` builds it) and the study's CPU networks and
+4 sampled actions, saves it, and then, in ``--rounds`` rounds, reloads that state and times ``--steps``
 more steps with flushing off and on (the order alternates from round to round, so that the shared CPU's load falls on
 both alike). It reports how many entries of the Q-values' gradient (what the critics' backward receives) are subnormal in one
 step after the warm-up, the median steps/s of each setting, and their ratio.
@@ -25,36 +26,33 @@ import tempfile
 import time
 from pathlib import Path
 
-import gymnasium as gym
 import torch as th
 
-import sb3_road.envs  # noqa: F401  (registers the sb3_road/ environments)
 from sb3_road import CalQL
+from sb3_road.config import build_model
 from sb3_road.common.precision import subnormal_count
 from sb3_road.cql import policies
 
 HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
 
 
 def build(args: argparse.Namespace) -> CalQL:
+    """The model that ``sb3-road train zoo_configs/calql.yml --env ENV`` builds (the authors' per-domain settings), with
+    the study's cpu-preset actions (4) and the given critic, fp32 or bf16, flushing off"""
     qf = [int(width) for width in args.qf.split(",")]
-    return CalQL(
-        "MlpPolicy",
-        gym.make(args.env),
-        replay_buffer_kwargs=dict(dataset=args.dataset),
-        policy_kwargs=dict(net_arch=dict(pi=[256, 256], qf=qf), orthogonal_init=True),
-        # zoo_configs/calql.yml's adroit_binary entry; the study's cpu preset's 4 sampled actions
-        cql_min_q_weight=1.0,
-        cql_max_target_backup=True,
-        cql_n_actions=4,
-        reward_scale=10.0,
-        reward_bias=-5.0,
-        actor_learning_rate=1e-4,
-        precision=args.precision,
-        flush_denormal=False,
-        device="cpu",
-        seed=0,
-    )
+    overrides = {
+        "algo": "calql",
+        "dataset": args.dataset,
+        "policy_kwargs": dict(net_arch=dict(pi=[256, 256], qf=qf), orthogonal_init=True),
+        "cql_n_actions": 4,
+        "precision": args.precision,
+        "flush_denormal": False,
+        "device": "cpu",
+        "seed": 0,
+    }
+    model, _, _ = build_model(ROOT / "zoo_configs" / "calql.yml", overrides, env_id=args.env)
+    return model
 
 
 def steps_per_s(model: CalQL, state: str, flush: bool, steps: int) -> float:
