@@ -20,9 +20,15 @@ presets:
     # params for one task, on top of `params` (session 10). door-cloned, seed 0 after 5,000 offline steps: 0.00 with Q 64-64,
     # 0.10 with Q 128-128 (seeds 1-4: 0.00; 20,000 steps: 0.00), 0.25 with Q 256-256 (affordable since CQL flushes subnormal
     # numbers: about 10 steps/s here). After 5,000 steps none of them moved online in a fixed-ratio pilot (study README, tenth session)
+    # Session 11: with Q 256-256 and 20,000 offline steps door moves online (seed 0: 0.00 after pre-training, every fixed ratio
+    # but 0.0 above it later), so the other Adroit tasks get the same settings: relocate-cloned and door-cloned-low had no
+    # fine-tuning run yet, pen-cloned only seed 0's fixed ratios at Q 64-64 and 5,000 offline steps (runs/study: flat)
     task_params:
-      door-cloned:
+      door-cloned: &adroit_cpu
         policy_kwargs: "dict(net_arch=dict(pi=[256, 256], qf=[256, 256]), orthogonal_init=True)"
+      relocate-cloned: *adroit_cpu
+      pen-cloned: *adroit_cpu
+      door-cloned-low: *adroit_cpu
   # the paper's scale (Appendix A/C; networks and step counts of zoo_configs/*.yml), for a GPU or a cluster
   paper:
     seeds: [0, 1, 2, 3]
@@ -46,10 +52,12 @@ tasks:
   pointmaze-large-play-evalgoal: {env: sb3_road/PointMaze-Large-Eval-v0, dataset: sb3_road/pointmaze-large-play-evalgoal-v0}
   # the authors' 20,000 offline steps (session 10): after 5,000 (Q 128-128 or 256-256) no fixed-ratio pilot moved online; after
   # 20,000 (Q 256-256, the cpu preset's task_params) a fixed:0.5 pilot rose to 0.45 at step 4,000, then fell back to 0.00 (study README, tenth session)
+  # (session 11: seed 0's main block moved, study README). The other Adroit tasks take the same 20,000 (session 11; at 5,000 steps
+  # relocate-cloned and door-cloned-low scored 0.00 after pre-training at Q 256-256, and pen-cloned's fixed ratios stayed flat at Q 64-64)
   door-cloned: {env: sb3_road/door-binary-v0, dataset: sb3_road/door-cloned-v0, offline_steps: 20000}
-  relocate-cloned: {env: sb3_road/relocate-binary-v0, dataset: sb3_road/relocate-cloned-v0}
-  pen-cloned: {env: sb3_road/pen-binary-v0, dataset: sb3_road/pen-cloned-v0}
-  door-cloned-low: {env: sb3_road/door-binary-v0, dataset: sb3_road/door-cloned-low-v0}
+  relocate-cloned: {env: sb3_road/relocate-binary-v0, dataset: sb3_road/relocate-cloned-v0, offline_steps: 20000}
+  pen-cloned: {env: sb3_road/pen-binary-v0, dataset: sb3_road/pen-cloned-v0, offline_steps: 20000}
+  door-cloned-low: {env: sb3_road/door-binary-v0, dataset: sb3_road/door-cloned-low-v0, offline_steps: 20000}
   # dense reward, 1000-step episodes: 5 evaluation episodes (the binary tasks need the preset's 20)
   halfcheetah-random: {env: HalfCheetah-v5, dataset: sb3_road/halfcheetah-random-v0, eval_episodes: 5}
   halfcheetah-medium-replay: {env: HalfCheetah-v5, dataset: sb3_road/halfcheetah-medium-replay-v0, eval_episodes: 5}
