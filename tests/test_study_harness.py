@@ -125,6 +125,34 @@ def test_summary_reads_each_runs_folder_with_its_own_pretraining(summarize, tmp_
         summarize.main(["--runs", roots[0], str(tmp_path / "other" / "study"), "--out", str(out)])
 
 
+def test_pooled_folders_make_one_table_and_a_seed_in_two_of_them_is_refused(summarize, tmp_path):
+    # door's seed 0 ran in study11, seed 1 in study12 (a wiped machine in between): one table of two seeds
+    for name, seed, final in (("study11", 0, 0.2), ("study12", 1, 0.6)):
+        _run_folder(tmp_path / name / "pretrain" / "door" / "calql" / f"s{seed}", seed, [(0, 0.0)], online_steps=0)
+        _run_folder(tmp_path / name / "finetune" / "door" / "calql" / "road" / f"s{seed}", seed, [(0, 0.0), (10, final)])
+    roots = [str(tmp_path / "study11"), str(tmp_path / "study12")]
+    out = tmp_path / "results"
+    assert summarize.main(["--runs", *roots, "--out", str(out)]) == 0
+    assert (out / "tables.md").read_text().count("### door, calql") == 2  # unpooled: a table per folder
+    assert summarize.main(["--runs", *roots, "--out", str(out), "--pool", "study11", "study12"]) == 0
+    text = (out / "tables.md").read_text()
+    assert text.count("### door, calql") == 1 and "### door, calql (`study11+study12`)" in text
+    assert "| road | 2 | 0.00 ± 0.00 | - | 0.40 ± 0.20 |" in text
+    with open(out / "runs.csv") as file:  # each run keeps its own folder
+        assert sorted((row["runs"], row["seed"]) for row in csv.DictReader(file)) == [("study11", "0"), ("study12", "1")]
+    # seed 0 fine-tuned again in a third session, from its own pre-training: never one table with study11's seed 0
+    _run_folder(tmp_path / "study13" / "pretrain" / "door" / "calql" / "s0", 0, [(0, 0.5)], online_steps=0)
+    _run_folder(tmp_path / "study13" / "finetune" / "door" / "calql" / "road" / "s0", 0, [(0, 0.5), (10, 0.9)])
+    fresh = tmp_path / "fresh"
+    with pytest.raises(SystemExit, match="seed 0 of door, calql was fine-tuned in each of them"):
+        summarize.main(["--runs", *roots, str(tmp_path / "study13"), "--out", str(fresh), "--pool", "study11", "study13"])
+    assert not fresh.exists()  # refused before anything was written
+    with pytest.raises(SystemExit, match="not among --runs"):
+        summarize.main(["--runs", *roots, "--out", str(fresh), "--pool", "study11", "study13"])
+    with pytest.raises(SystemExit, match="each in one pool only"):
+        summarize.main(["--runs", *roots, "--out", str(fresh), "--pool", "study11", "study12", "--pool", "study12", "study11"])
+
+
 @pytest.fixture(scope="module")
 def name_printed_bonus():
     yield _load_script("name_printed_bonus")

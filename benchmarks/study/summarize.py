@@ -18,11 +18,15 @@ Writes into ``--out``:
   new policy and Balanced Replay's offline share of the batches (each the mean of its logged values), online steps,
   wall time;
 - ``pretrain.csv``: the score after pre-training of every pre-training run, and its ``--runs`` folder;
-- ``tables.md``: per task, backbone and ``--runs`` folder, mean ± standard error over seeds for every method; the
+- ``tables.md``: per task, backbone and ``--runs`` folder (or ``--pool`` of folders), mean ± standard error over seeds
+  for every method; the
   best fixed ratio (by final score, ties broken by the area under the curve) is marked, and each ROAD row says
   whether it is above it, within noise of it, or below it (within noise: the difference of the means is at most
   twice its standard error; not judged with one seed); rows with a prefix (``pex+road``) are set against the best
   fixed ratio with the same prefix (``pex+fixed:...``);
+  ``--pool study11 study12`` makes one table per task and backbone of those folders' runs, for a cell whose seeds
+  were run in several sessions (seed 0 in one, seed 1 in the next): refused where a seed of a cell has fine-tuning
+  runs in two of the pooled folders, since its methods would then not share one pre-training;
 - ``raw.tar.xz``: every run's ``config.yml``, ``progress.csv``, ``mixing_history.csv`` and ``summary.yml``.
 """
 
@@ -135,15 +139,45 @@ def mean_se(values: list[float]) -> tuple[float, float]:
 BANDITS = ("road", "discounted-ucb", "sliding-window-ucb", "delayed-ucb")
 
 
-def tables(rows: list[dict]) -> str:
+def pool_names(pools: list[list[str]], names: list[str]) -> dict[str, str]:
+    """
+    :param pools: groups of ``--runs`` folder names (``--pool``) whose runs make one table per task and backbone
+    :param names: the ``--runs`` folder names
+    :return: the table group of each folder name: its pool's names joined by ``+``, or the folder's own name
+    """
+    group = {name: name for name in names}
+    for pool in pools:
+        unknown = [name for name in pool if name not in group]
+        if unknown:
+            raise SystemExit(f"--pool names folders that are not among --runs: {', '.join(unknown)}. Pass them to --runs too.")
+        taken = [name for name in pool if group[name] != name]
+        if taken or len(pool) < 2 or len(set(pool)) < len(pool):
+            raise SystemExit(f"--pool {' '.join(pool)}: a pool needs two or more distinct folders, each in one pool only.")
+        for name in pool:
+            group[name] = "+".join(pool)
+    return group
+
+
+def tables(rows: list[dict], group: "dict[str, str] | None" = None) -> str:
     """
     :param rows: :func:`run_row`'s rows
-    :return: one table per task, backbone and ``--runs`` folder: the rows of one table share their pre-training
-        (each seed's), so a method run again in a later session's folder is a row of that folder's table
+    :param group: the table group of each ``--runs`` folder name (:func:`pool_names`); by default each its own
+    :return: one table per task, backbone and group: the rows of one seed in a table share their pre-training, so a
+        method run again in a later session's folder is a row of that folder's table unless the two are pooled,
+        and pooling two folders that fine-tuned the same seed of a cell is refused
     """
+    group = group or {}
+    rows = [{**r, "group": group.get(r["runs"], r["runs"])} for r in rows]
     lines = []
-    for task, backbone, runs in sorted({(r["task"], r["backbone"], r["runs"]) for r in rows}):
-        cell = [r for r in rows if (r["task"], r["backbone"], r["runs"]) == (task, backbone, runs)]
+    for task, backbone, runs in sorted({(r["task"], r["backbone"], r["group"]) for r in rows}):
+        cell = [r for r in rows if (r["task"], r["backbone"], r["group"]) == (task, backbone, runs)]
+        for seed in sorted({r["seed"] for r in cell}):
+            folders = sorted({r["runs"] for r in cell if r["seed"] == seed})
+            if len(folders) > 1:
+                raise SystemExit(
+                    f"--pool {' '.join(folders)}: seed {seed} of {task}, {backbone} was fine-tuned in each of them, from "
+                    "different pre-trainings; one table cannot hold both. Leave these folders unpooled."
+                )
         methods = sorted({r["method"] for r in cell}, key=_method_order)
         stats = {}
         for method in methods:
@@ -227,11 +261,15 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--runs", nargs="+", default=["runs/study"], help="run_study.py --out folders")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
+    parser.add_argument(
+        "--pool", nargs="+", action="append", default=[], metavar="NAME",
+        help="--runs folder names (e.g. study11 study12) whose runs make one table per task and backbone; repeatable",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     names = [os.path.basename(os.path.abspath(root)) for root in args.runs]
     if len(set(names)) < len(names):
         raise SystemExit(f"The --runs folders need distinct names (raw.tar.xz is named by them): {', '.join(args.runs)}.")
-    os.makedirs(args.out, exist_ok=True)
+    group = pool_names(args.pool, names)
     pre_rows, rows, archived = [], [], []
     for root, name in zip(args.runs, names, strict=True):
         for path in finished_runs(root, "pretrain"):
@@ -243,10 +281,12 @@ def main(argv: list[str] | None = None) -> int:
         for path in finished_runs(root, "finetune"):
             rows.append(run_row(path, root))
             archived.append((path, root))
+    text = tables(rows, group)  # before anything is written: a refused pool leaves --out as it was
+    os.makedirs(args.out, exist_ok=True)
     write_csv(os.path.join(args.out, "pretrain.csv"), pre_rows)
     write_csv(os.path.join(args.out, "runs.csv"), rows)
     with open(os.path.join(args.out, "tables.md"), "w") as file:
-        file.write(tables(rows))
+        file.write(text)
     with tarfile.open(os.path.join(args.out, "raw.tar.xz"), "w:xz") as archive:
         for path, root in archived:
             for file_name in RAW_FILES:
