@@ -147,6 +147,12 @@ def test_pooled_folders_make_one_table_and_a_seed_in_two_of_them_is_refused(summ
     with pytest.raises(SystemExit, match="seed 0 of door, calql was fine-tuned in each of them"):
         summarize.main(["--runs", *roots, str(tmp_path / "study13"), "--out", str(fresh), "--pool", "study11", "study13"])
     assert not fresh.exists()  # refused before anything was written
+    # a task of one pooled folder only is named by that folder
+    _run_folder(tmp_path / "study12" / "pretrain" / "pen" / "calql" / "s0", 0, [(0, 0.1)], online_steps=0)
+    _run_folder(tmp_path / "study12" / "finetune" / "pen" / "calql" / "road" / "s0", 0, [(0, 0.1), (10, 0.3)])
+    assert summarize.main(["--runs", *roots, "--out", str(out), "--pool", "study11", "study12"]) == 0
+    text = (out / "tables.md").read_text()
+    assert "### door, calql (`study11+study12`)" in text and "### pen, calql (`study12`)" in text
     with pytest.raises(SystemExit, match="not among --runs"):
         summarize.main(["--runs", *roots, "--out", str(fresh), "--pool", "study11", "study13"])
     with pytest.raises(SystemExit, match="each in one pool only"):

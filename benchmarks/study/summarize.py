@@ -193,7 +193,8 @@ def tables(rows: list[dict], group: "dict[str, str] | None" = None) -> str:
             fixed = [m for m in methods if _family(m) == family and m[len(family) :].startswith("fixed:")]
             if fixed:
                 best_of[family] = max(fixed, key=lambda m: (stats[m]["final_score"][0], stats[m]["auc"][0]))
-        lines += [f"### {task}, {backbone} (`{runs}`)", ""]
+        present = "+".join(dict.fromkeys(r["runs"] for r in cell))  # the folders with runs in this cell, in --runs order
+        lines += [f"### {task}, {backbone} (`{present}`)", ""]
         lines += [
             "| method | seeds | after pre-training | lowest in first 10% | final | AUC | vs best fixed |",
             "| --- | ---: | ---: | ---: | ---: | ---: | --- |",
