@@ -19,8 +19,7 @@ Writes into ``--out``:
   wall time;
 - ``pretrain.csv``: the score after pre-training of every pre-training run, and its ``--runs`` folder;
 - ``tables.md``: per task, backbone and ``--runs`` folder (or ``--pool`` of folders), mean ± standard error over seeds
-  for every method; the
-  best fixed ratio (by final score, ties broken by the area under the curve) is marked, and each ROAD row says
+  for every method; the best fixed ratio (by final score, ties broken by the area under the curve) is marked, and each ROAD row says
   whether it is above it, within noise of it, or below it (within noise: the difference of the means is at most
   twice its standard error; not judged with one seed); rows with a prefix (``pex+road``) are set against the best
   fixed ratio with the same prefix (``pex+fixed:...``);
@@ -175,8 +174,8 @@ def tables(rows: list[dict], group: "dict[str, str] | None" = None) -> str:
             folders = sorted({r["runs"] for r in cell if r["seed"] == seed})
             if len(folders) > 1:
                 raise SystemExit(
-                    f"--pool {' '.join(folders)}: seed {seed} of {task}, {backbone} was fine-tuned in each of them, from "
-                    "different pre-trainings; one table cannot hold both. Leave these folders unpooled."
+                    f"--pool: seed {seed} of {task}, {backbone} was fine-tuned in each of {', '.join(folders)}, from "
+                    "different pre-trainings, and one table cannot hold both. Leave these folders in separate pools."
                 )
         methods = sorted({r["method"] for r in cell}, key=_method_order)
         stats = {}
