@@ -144,7 +144,7 @@ def test_pooled_folders_make_one_table_and_a_seed_in_two_of_them_is_refused(summ
     _run_folder(tmp_path / "study13" / "pretrain" / "door" / "calql" / "s0", 0, [(0, 0.5)], online_steps=0)
     _run_folder(tmp_path / "study13" / "finetune" / "door" / "calql" / "road" / "s0", 0, [(0, 0.5), (10, 0.9)])
     fresh = tmp_path / "fresh"
-    with pytest.raises(SystemExit, match="seed 0 of door, calql was fine-tuned in each of them"):
+    with pytest.raises(SystemExit, match="seed 0 of door, calql was fine-tuned in each of study11, study13"):
         summarize.main(["--runs", *roots, str(tmp_path / "study13"), "--out", str(fresh), "--pool", "study11", "study13"])
     assert not fresh.exists()  # refused before anything was written
     # a task of one pooled folder only is named by that folder

@@ -19,10 +19,10 @@ Writes into ``--out``:
   wall time;
 - ``pretrain.csv``: the score after pre-training of every pre-training run, and its ``--runs`` folder;
 - ``tables.md``: per task, backbone and ``--runs`` folder (or ``--pool`` of folders), mean ± standard error over seeds
-  for every method; the best fixed ratio (by final score, ties broken by the area under the curve) is marked, and each ROAD row says
-  whether it is above it, within noise of it, or below it (within noise: the difference of the means is at most
-  twice its standard error; not judged with one seed); rows with a prefix (``pex+road``) are set against the best
-  fixed ratio with the same prefix (``pex+fixed:...``);
+  for every method; the best fixed ratio (by final score, ties broken by the area under the curve) is marked, and
+  each ROAD row says whether it is above it, within noise of it, or below it (within noise: the difference of the
+  means is at most twice its standard error; not judged with one seed); rows with a prefix (``pex+road``) are set
+  against the best fixed ratio with the same prefix (``pex+fixed:...``);
   ``--pool study11 study12`` makes one table per task and backbone of those folders' runs, for a cell whose seeds
   were run in several sessions (seed 0 in one, seed 1 in the next): refused where a seed of a cell has fine-tuning
   runs in two of the pooled folders, since its methods would then not share one pre-training;
