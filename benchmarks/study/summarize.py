@@ -19,10 +19,11 @@ Writes into ``--out``:
   wall time;
 - ``pretrain.csv``: the score after pre-training of every pre-training run, and its ``--runs`` folder;
 - ``tables.md``: per task, backbone and ``--runs`` folder (or ``--pool`` of folders), mean ± standard error over seeds
-  for every method; the best fixed ratio (by final score, ties broken by the area under the curve) is marked, and
-  each ROAD row says whether it is above it, within noise of it, or below it (within noise: the difference of the
-  means is at most twice its standard error; not judged with one seed); rows with a prefix (``pex+road``) are set
-  against the best fixed ratio with the same prefix (``pex+fixed:...``);
+  for every method; the best fixed ratio (by final score over the seeds that every fixed ratio ran, ties broken by the
+  area under the curve) is marked, and each ROAD row says whether it is above it, within noise of it, or below it,
+  judged on the seeds the two rows share (named where those are not all the seeds of both; within noise: the
+  difference of the means is at most twice its standard error; not judged on one seed); rows with a prefix
+  (``pex+road``) are set against the best fixed ratio with the same prefix (``pex+fixed:...``);
   ``--pool study11 study12`` makes one table per task and backbone of those folders' runs, for a cell whose seeds
   were run in several sessions (seed 0 in one, seed 1 in the next): refused where a seed of a cell has fine-tuning
   runs in two of the pooled folders, since its methods would then not share one pre-training;
@@ -178,20 +179,23 @@ def tables(rows: list[dict], group: "dict[str, str] | None" = None) -> str:
                     "different pre-trainings, and one table cannot hold both. Leave these folders in separate pools."
                 )
         methods = sorted({r["method"] for r in cell}, key=_method_order)
-        stats = {}
+        stats, seeds = {}, {}
         for method in methods:
             mine = [r for r in cell if r["method"] == method]
-            stats[method] = {
-                key: mean_se([r[key] for r in mine]) for key in ("pretrain_score", "min_first_10pct", "final_score", "auc")
-            }
+            stats[method] = {key: mean_se([r[key] for r in mine]) for key in METRICS}
             stats[method]["n"] = len(mine)
-        # each bandit row is set against the best fixed ratio of its own family (PEX's rows against PEX's fixed rows);
-        # ties of the final score (common with success rates) are broken by the area under the curve
+            seeds[method] = {r["seed"] for r in mine}
+
+        # each bandit row is set against the best fixed ratio of its own family (PEX's rows against PEX's fixed rows),
+        # chosen on the seeds that all of them ran (a seed whose block is half run must not pick it); ties of the final
+        # score (common with success rates) are broken by the area under the curve
         best_of: dict[str, str] = {}
         for family in {_family(m) for m in methods}:
             fixed = [m for m in methods if _family(m) == family and m[len(family) :].startswith("fixed:")]
             if fixed:
-                best_of[family] = max(fixed, key=lambda m: (stats[m]["final_score"][0], stats[m]["auc"][0]))
+                shared = set.intersection(*(seeds[m] for m in fixed)) or set.union(*(seeds[m] for m in fixed))
+                rank = {m: (_on(cell, m, shared, "final_score")[0], _on(cell, m, shared, "auc")[0]) for m in fixed}
+                best_of[family] = max(fixed, key=rank.__getitem__)
         present = "+".join(dict.fromkeys(r["runs"] for r in cell))  # the folders with runs in this cell, in --runs order
         lines += [f"### {task}, {backbone} (`{present}`)", ""]
         lines += [
@@ -206,12 +210,23 @@ def tables(rows: list[dict], group: "dict[str, str] | None" = None) -> str:
             if method == best:
                 mark = "**best fixed**" if not family else f"**best {family}fixed**"
             elif best is not None and method[len(family) :].startswith(BANDITS):
-                enough = s["n"] > 1 and stats[best]["n"] > 1
-                mark = _compare(s["final_score"], stats[best]["final_score"]) if enough else "n/a (one seed)"
+                # compared on the seeds both ran, so that a row with fewer seeds meets the same pre-trainings
+                shared = seeds[method] & seeds[best]
+                if len(shared) < 2:
+                    mark = "n/a (one seed)" if min(len(seeds[method]), len(seeds[best])) < 2 else "n/a (< 2 shared seeds)"
+                else:
+                    mark = _compare(_on(cell, method, shared, "final_score"), _on(cell, best, shared, "final_score"))
+                    if seeds[method] != seeds[best]:
+                        mark += f" (on seeds {', '.join(str(seed) for seed in sorted(shared))})"
             cells = [_fmt(*s[key]) for key in METRICS]
             lines.append(f"| {method} | {s['n']} | " + " | ".join(cells) + f" | {mark} |")
         lines.append("")
     return "\n".join(lines)
+
+
+def _on(cell: list[dict], method: str, chosen: set, key: str) -> tuple[float, float]:
+    """:return: mean and standard error of ``method``'s ``key`` over its rows of ``cell`` whose seed is in ``chosen``"""
+    return mean_se([r[key] for r in cell if r["method"] == method and r["seed"] in chosen])
 
 
 def _family(method: str) -> str:
