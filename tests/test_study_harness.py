@@ -161,25 +161,31 @@ def test_pooled_folders_make_one_table_and_a_seed_in_two_of_them_is_refused(summ
 
 def test_a_half_run_seed_neither_picks_the_best_fixed_ratio_nor_judges_rows_that_lack_it(summarize):
     # seed 2 of the main block is half run: fixed:0.1 has it, fixed:0.2 not yet; the best fixed ratio is chosen on
-    # seeds 0-1, which both ran, and each ROAD row is judged against it on the seeds the two share
-    finals = {
-        "fixed:0.1": {0: 0.2, 1: 0.2, 2: 1.0},  # best over its own seeds (0.47), only because of seed 2
-        "fixed:0.2": {0: 0.4, 1: 0.4},
-        "road": {0: 0.9, 1: 0.9, 2: 0.0},
-        "road:bonus=paper": {1: 0.5, 2: 0.5},
+    # seeds 0-1, which both ran, and each ROAD row is judged against it on the seeds the two share, once by the final
+    # score and once by the area under the curve
+    scores = {  # method -> seed -> (final score, AUC)
+        "fixed:0.1": {0: (0.2, 0.3), 1: (0.2, 0.3), 2: (1.0, 0.9)},  # best final over its own seeds (0.47): seed 2
+        "fixed:0.2": {0: (0.4, 0.2), 1: (0.4, 0.2)},
+        "road": {0: (0.9, 0.3), 1: (0.9, 0.3), 2: (0.0, 0.0)},
+        "road:bonus=paper": {1: (0.5, 0.5), 2: (0.5, 0.5)},
     }
     rows = [
         {"task": "door", "backbone": "calql", "runs": "study12", "method": method, "seed": seed,
-         "pretrain_score": 0.0, "min_first_10pct": 0.0, "final_score": final, "auc": final / 2}
-        for method, by_seed in finals.items()
-        for seed, final in by_seed.items()
+         "pretrain_score": 0.0, "min_first_10pct": 0.0, "final_score": final, "auc": auc}
+        for method, by_seed in scores.items()
+        for seed, (final, auc) in by_seed.items()
     ]  # fmt: skip
     lines = {line.split(" | ")[0]: line for line in summarize.tables(rows).splitlines() if line.startswith("| ")}
-    assert lines["| fixed:0.1"].endswith("|  |") and lines["| fixed:0.2"].endswith("| **best fixed** |")
-    # seeds 0-1: 0.90 against 0.40; over all its seeds road (0.60 ± 0.30) would be within noise of fixed:0.1
-    assert lines["| road"].startswith("| road | 3 | 0.00 ± 0.00 | 0.00 ± 0.00 | 0.60 ± 0.30 |")
-    assert lines["| road"].endswith("| above (on seeds 0, 1) |")
-    assert lines["| road:bonus=paper"].endswith("| n/a (< 2 shared seeds) |")  # it shares seed 1 only
+    # by final on seeds 0-1: fixed:0.2 (0.40 against 0.20); by AUC: fixed:0.1 (0.30 against 0.20)
+    assert lines["| fixed:0.1"].endswith("| 0.47 ± 0.27 | 0.50 ± 0.20 |  | **best fixed** |")
+    assert lines["| fixed:0.2"].endswith("| **best fixed** |  |")
+    # by final on seeds 0-1: 0.90 against 0.40 (over all its seeds, 0.60 ± 0.30 would be within noise of fixed:0.1's
+    # 0.47 ± 0.27); by AUC on seeds 0-2, which both ran: 0.20 ± 0.10 against 0.50 ± 0.20, within noise
+    assert lines["| road"] == (
+        "| road | 3 | 0.00 ± 0.00 | 0.00 ± 0.00 | 0.60 ± 0.30 | 0.20 ± 0.10 | above (on seeds 0, 1) | within noise |"
+    )
+    # it shares seed 1 only with fixed:0.2, seeds 1-2 with fixed:0.1
+    assert lines["| road:bonus=paper"].endswith("| n/a (< 2 shared seeds) | within noise (on seeds 1, 2) |")
 
 
 @pytest.fixture(scope="module")

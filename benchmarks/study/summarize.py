@@ -19,11 +19,12 @@ Writes into ``--out``:
   wall time;
 - ``pretrain.csv``: the score after pre-training of every pre-training run, and its ``--runs`` folder;
 - ``tables.md``: per task, backbone and ``--runs`` folder (or ``--pool`` of folders), mean ± standard error over seeds
-  for every method; the best fixed ratio (by final score over the seeds that every fixed ratio ran, ties broken by the
-  area under the curve) is marked, and each ROAD row says whether it is above it, within noise of it, or below it,
-  judged on the seeds the two rows share (named where those are not all the seeds of both; within noise: the
-  difference of the means is at most twice its standard error; not judged on one seed); rows with a prefix
-  (``pex+road``) are set against the best fixed ratio with the same prefix (``pex+fixed:...``);
+  for every method, and two columns of marks, one by the final score and one by the area under the curve: the best
+  fixed ratio by that metric (over the seeds that every fixed ratio ran; ties broken by the other metric), and
+  whether each ROAD row is above it, within noise of it, or below it by that metric, judged on the seeds the two rows
+  share (named where those are not all the seeds of both; within noise: the difference of the means is at most
+  twice its standard error; not judged on one seed); rows with a prefix (``pex+road``) are set against the best
+  fixed ratio with the same prefix (``pex+fixed:...``);
   ``--pool study11 study12`` makes one table per task and backbone of those folders' runs, for a cell whose seeds
   were run in several sessions (seed 0 in one, seed 1 in the next): refused where a seed of a cell has fine-tuning
   runs in two of the pooled folders, since its methods would then not share one pre-training;
@@ -185,43 +186,56 @@ def tables(rows: list[dict], group: "dict[str, str] | None" = None) -> str:
             stats[method] = {key: mean_se([r[key] for r in mine]) for key in METRICS}
             stats[method]["n"] = len(mine)
             seeds[method] = {r["seed"] for r in mine}
-
-        # each bandit row is set against the best fixed ratio of its own family (PEX's rows against PEX's fixed rows),
-        # chosen on the seeds that all of them ran (a seed whose block is half run must not pick it); ties of the final
-        # score (common with success rates) are broken by the area under the curve
-        best_of: dict[str, str] = {}
-        for family in {_family(m) for m in methods}:
-            fixed = [m for m in methods if _family(m) == family and m[len(family) :].startswith("fixed:")]
-            if fixed:
-                shared = set.intersection(*(seeds[m] for m in fixed)) or set.union(*(seeds[m] for m in fixed))
-                rank = {m: (_on(cell, m, shared, "final_score")[0], _on(cell, m, shared, "auc")[0]) for m in fixed}
-                best_of[family] = max(fixed, key=rank.__getitem__)
+        by_final = _marks(cell, methods, seeds, "final_score", "auc")
+        by_auc = _marks(cell, methods, seeds, "auc", "final_score")
         present = "+".join(dict.fromkeys(r["runs"] for r in cell))  # the folders with runs in this cell, in --runs order
         lines += [f"### {task}, {backbone} (`{present}`)", ""]
         lines += [
-            "| method | seeds | after pre-training | lowest in first 10% | final | AUC | vs best fixed |",
-            "| --- | ---: | ---: | ---: | ---: | ---: | --- |",
+            "| method | seeds | after pre-training | lowest in first 10% | final | AUC "
+            "| vs best fixed, by final | vs best fixed, by AUC |",
+            "| --- | ---: | ---: | ---: | ---: | ---: | --- | --- |",
         ]
         for method in methods:
-            s = stats[method]
-            mark = ""
-            family = _family(method)
-            best = best_of.get(family)
-            if method == best:
-                mark = "**best fixed**" if not family else f"**best {family}fixed**"
-            elif best is not None and method[len(family) :].startswith(BANDITS):
-                # compared on the seeds both ran, so that a row with fewer seeds meets the same pre-trainings
-                shared = seeds[method] & seeds[best]
-                if len(shared) < 2:
-                    mark = "n/a (one seed)" if min(len(seeds[method]), len(seeds[best])) < 2 else "n/a (< 2 shared seeds)"
-                else:
-                    mark = _compare(_on(cell, method, shared, "final_score"), _on(cell, best, shared, "final_score"))
-                    if seeds[method] != seeds[best]:
-                        mark += f" (on seeds {', '.join(str(seed) for seed in sorted(shared))})"
-            cells = [_fmt(*s[key]) for key in METRICS]
-            lines.append(f"| {method} | {s['n']} | " + " | ".join(cells) + f" | {mark} |")
+            cells = [_fmt(*stats[method][key]) for key in METRICS]
+            lines.append(
+                f"| {method} | {stats[method]['n']} | " + " | ".join(cells) + f" | {by_final[method]} | {by_auc[method]} |"
+            )
         lines.append("")
     return "\n".join(lines)
+
+
+def _marks(cell: list[dict], methods: list[str], seeds: dict[str, set], key: str, tie: str) -> dict[str, str]:
+    """
+    :param cell: the rows of one table
+    :param methods: its methods
+    :param seeds: the seeds of each method
+    :param key: the metric that ranks the fixed ratios and judges the bandit rows (``final_score`` or ``auc``)
+    :param tie: the metric that breaks ties of ``key`` (common with success rates)
+    :return: each method's mark: ``**best fixed**`` on the best fixed ratio of its family (PEX's rows are set against
+        PEX's fixed rows), chosen on the seeds that all of the family's fixed ratios ran (a seed whose block is half
+        run must not pick it); above, within noise or below it on each bandit row, judged on the seeds the two rows
+        share; empty on the other rows
+    """
+    marks = dict.fromkeys(methods, "")
+    for family in {_family(m) for m in methods}:
+        fixed = [m for m in methods if _family(m) == family and m[len(family) :].startswith("fixed:")]
+        if not fixed:
+            continue
+        shared = set.intersection(*(seeds[m] for m in fixed)) or set.union(*(seeds[m] for m in fixed))
+        rank = {m: (_on(cell, m, shared, key)[0], _on(cell, m, shared, tie)[0]) for m in fixed}
+        best = max(fixed, key=rank.__getitem__)
+        marks[best] = "**best fixed**" if not family else f"**best {family}fixed**"
+        for method in methods:
+            if _family(method) != family or not method[len(family) :].startswith(BANDITS):
+                continue
+            shared = seeds[method] & seeds[best]  # so that a row with fewer seeds meets the same pre-trainings
+            if len(shared) < 2:
+                marks[method] = "n/a (one seed)" if min(len(seeds[method]), len(seeds[best])) < 2 else "n/a (< 2 shared seeds)"
+            else:
+                marks[method] = _compare(_on(cell, method, shared, key), _on(cell, best, shared, key))
+                if seeds[method] != seeds[best]:
+                    marks[method] += f" (on seeds {', '.join(str(seed) for seed in sorted(shared))})"
+    return marks
 
 
 def _on(cell: list[dict], method: str, chosen: set, key: str) -> tuple[float, float]:
