@@ -85,6 +85,23 @@ def test_the_grid_runs_seed_by_seed_across_blocks(run_study):
     ]
 
 
+def test_block_order_runs_the_main_blocks_seeds_before_the_appendix_rows(run_study, tmp_path, capsys):
+    # door-cloned: the main block's seeds first, so that a seed's appendix rows do not delay the next seed's main block
+    protocol, _ = run_study.load_protocol(os.path.join(ROOT, "benchmarks", "study", "protocol.yml"), "cpu")
+    methods = ["fixed:0.3", "road:bonus=ucb1", "delayed-ucb:bonus=paper"]
+    grid = run_study.cells(protocol, ["door-cloned"], ["calql"], methods, [0, 1], order="block")
+    assert [(run_study.method_entry(method)[0], seed) for _, _, method, seed in grid] == [
+        ("fixed:0.3", 0), ("road:bonus=ucb1", 0), ("fixed:0.3", 1), ("road:bonus=ucb1", 1),
+        ("delayed-ucb:bonus=paper", 0), ("delayed-ucb:bonus=paper", 1),
+    ]  # fmt: skip
+    # the same cells as seed by seed, only in another order; and an unknown order is refused
+    assert sorted(map(str, grid)) == sorted(map(str, run_study.cells(protocol, ["door-cloned"], ["calql"], methods, [0, 1])))
+    with pytest.raises(SystemExit) as raised:
+        run_study.main(["--out", str(tmp_path / "grid"), "--order", "task", "--tasks", "door-cloned", "--dry-run"])
+    assert raised.value.code == 2 and "--order" in capsys.readouterr().err
+    assert not os.path.exists(tmp_path / "grid")
+
+
 def test_no_workers_is_refused_before_anything_runs(run_study, tmp_path, capsys):
     # --workers 0 used to loop forever: runs were ready but none could start
     with pytest.raises(SystemExit) as raised:

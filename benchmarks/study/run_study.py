@@ -4,11 +4,13 @@ Run the study's grid (``benchmarks/study/protocol.yml``) as plain ``sb3-road tra
 Each (task, backbone, seed) is pre-trained once (``--online-steps 0``); every method then fine-tunes from that saved
 model (``--pretrained``). Runs that already finished are skipped, and a run that a kill left unfinished goes on
 with ``sb3-road train --resume``, so the same command continues an interrupted grid. Fine-tuning runs are ordered
-seed by seed (all methods of seed 0 first), so that a partial grid is balanced.
+seed by seed (all methods of seed 0 first), so that a partial grid is balanced; ``--order block`` runs each block of
+the protocol over all seeds before the next (the main block's five seeds before the appendix rows).
 
     python benchmarks/study/run_study.py --out runs/study --workers 2                 # the whole CPU grid
     python benchmarks/study/run_study.py --out runs/study --phase pretrain            # scores after pre-training only
     python benchmarks/study/run_study.py --out runs/study --tasks door-cloned --methods road fixed:0.3 --seeds 0 1
+    python benchmarks/study/run_study.py --out runs/study --tasks door-cloned --order block   # main block first
     python benchmarks/study/run_study.py --dry-run                                    # print the commands
 
 Each process runs with one torch thread (the fastest on shared cores, measured in issue 6); ``--workers`` processes
@@ -75,13 +77,19 @@ def method_entry(method: "str | dict") -> tuple[str, str, dict]:
     return str(method.get("label") or method["mixing"]), str(method["mixing"]), dict(method.get("params") or {})
 
 
-def cells(protocol: dict, tasks, backbones, methods, seeds) -> list[tuple[str, str, "str | dict", int]]:
+def cells(protocol: dict, tasks, backbones, methods, seeds, order: str = "seed") -> list[tuple[str, str, "str | dict", int]]:
     """
-    :return: the ``(task, backbone, method, seed)`` cells of the grid that pass the filters, without repeats, seed by
-        seed (all cells of the first seed first, in the protocol's order)
+    :param order: ``"seed"``: all selected cells of the first seed first, across the blocks (a grid cut short has
+        every selected method on its first seeds); ``"block"``: each block of the protocol over all seeds before the
+        next block, seed by seed within it (the main block's seeds before the appendix rows)
+    :return: the ``(task, backbone, method, seed)`` cells of the grid that pass the filters, without repeats, in
+        ``order`` (the protocol's order within a seed)
     """
+    if order not in ("seed", "block"):
+        raise SystemExit(f"Unknown order {order!r}: use seed or block.")
     out: list[tuple[str, str, str | dict, int]] = []
-    for block in protocol["grid"]:
+    first_block: list[int] = []  # per cell of out, the index of the first block that has it (a PEX method is a dict)
+    for index, block in enumerate(protocol["grid"]):
         block_methods = protocol["methods"][block["methods"]]
         for seed in seeds:
             for task in block["tasks"]:
@@ -94,9 +102,10 @@ def cells(protocol: dict, tasks, backbones, methods, seeds) -> list[tuple[str, s
                         cell = (task, backbone, method, seed)
                         if cell not in out:
                             out.append(cell)
-    # seed by seed across the blocks too (a stable sort keeps the blocks' order within a seed), so that a grid cut
-    # short has every selected method on its first seeds
-    return sorted(out, key=lambda cell: cell[3])
+                            first_block.append(index)
+    # a stable sort keeps the blocks' order within a seed
+    keys = [(seed,) if order == "seed" else (index, seed) for (*_, seed), index in zip(out, first_block)]
+    return [cell for _, cell in sorted(zip(keys, out), key=lambda pair: pair[0])]
 
 
 def base_args(protocol: dict, preset: dict, task: str, backbone: str, seed: int) -> list[str]:
@@ -217,6 +226,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--backbones", nargs="*", help="only these backbones (cql, calql)")
     parser.add_argument("--methods", nargs="*", help="these mixing specs instead of the blocks' (e.g. fixed:0.3 road)")
     parser.add_argument("--seeds", nargs="*", type=int, help="these seeds instead of the preset's")
+    parser.add_argument(
+        "--order",
+        choices=["seed", "block"],
+        default="seed",
+        help="fine-tune seed by seed across the blocks (seed), or block by block, each over all seeds (block)",
+    )
     parser.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     args = parser.parse_args(argv)
     if args.workers < 1:
@@ -225,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [task for task in args.tasks or [] if task not in protocol["tasks"]]
     if unknown:
         raise SystemExit(f"Unknown task(s) {unknown}: the protocol has {', '.join(protocol['tasks'])}.")
-    grid = cells(protocol, args.tasks, args.backbones, args.methods, args.seeds or preset["seeds"])
+    grid = cells(protocol, args.tasks, args.backbones, args.methods, args.seeds or preset["seeds"], args.order)
     if not grid:
         raise SystemExit("No run matches the filters.")
     jobs = make_jobs(protocol, preset, grid, args.out, args.phase)
