@@ -166,6 +166,31 @@ def test_kill_and_resume_small(tmp_path):
     assert [phase for _, phase in kills] == ["offline", "online"] and lost == 0
 
 
+def test_checkpoints_leave_the_run_unchanged(tmp_path):
+    # the study adds checkpoints (run_study.py --checkpoint-every) to a grid whose first runs had none: a run with
+    # them must learn, act and choose exactly as the same run without them
+    dataset = str(tmp_path / "point.npz")
+    make_point_dataset(n_episodes=10).to_npz(dataset)
+    runs = {every: tmp_path / f"every{every}" for every in ("0", "25")}
+    for every, out in runs.items():
+        args = run_args(dataset, out, 300, 150)
+        args[args.index("--checkpoint-every") + 1] = every
+        assert main(args) == 0
+    assert len(os.listdir(runs["25"] / "checkpoints")) >= 1
+    reference, checkpointed = final_weights(runs["0"]), final_weights(runs["25"])
+    assert reference.keys() == checkpointed.keys() and all(th.equal(reference[k], checkpointed[k]) for k in reference)
+    buffers = [online_buffer(out) for out in runs.values()]
+    assert all(np.array_equal(buffers[0][name], buffers[1][name]) for name in ("observations", "actions", "rewards"))
+    histories = [open(os.path.join(out, "mixing_history.csv")).read() for out in runs.values()]
+    assert histories[0] == histories[1] and histories[0].count("\n") > 2
+
+    def evaluations(out):  # the offline phase in chunks logs a row per chunk: the evaluations must be the same
+        rows = csv.DictReader(open(os.path.join(out, "progress.csv")))
+        return [(row["time/total_timesteps"], row["eval/mean_reward"]) for row in rows if row.get("eval/mean_reward")]
+
+    assert evaluations(runs["0"]) == evaluations(runs["25"]) and len(evaluations(runs["0"])) == 3
+
+
 @pytest.mark.expensive
 def test_kill_and_resume_20_cycles(tmp_path):
     seed = int(os.environ.get("SB3_ROAD_KILL_SEED", "12"))

@@ -3,6 +3,7 @@
 import csv
 import importlib.util
 import os
+import shlex
 import sys
 import tarfile
 
@@ -54,6 +55,23 @@ def test_a_killed_run_is_resumed_and_a_new_one_started(run_study, tmp_path):
     # finished: skipped by the runner (the run files and the summary, no marker)
     _touch(fixed.out, "config.yml", "progress.csv", "model.zip", "summary.yml")
     assert run_study.finished(fixed.out)
+
+
+def test_every_run_checkpoints_at_each_evaluation_unless_told_otherwise(run_study, capsys):
+    # a session's end kills the two runs in flight: without checkpoints a 10,000-step door run began again from 0
+    from sb3_road.cli import _train_overrides, build_parser
+
+    protocol, preset = run_study.load_protocol(os.path.join(ROOT, "benchmarks", "study", "protocol.yml"), "cpu")
+    grid = run_study.cells(protocol, ["door-cloned"], ["calql"], ["road:bonus=ucb1"], [0])
+    assert run_study.main(["--dry-run", "--tasks", "door-cloned", "--backbones", "calql", "--methods", "fixed:0.3"]) == 0
+    commands = [shlex.split(line)[2:] for line in capsys.readouterr().out.splitlines()]  # as a shell would read them
+    assert len(commands) == 2 * len(preset["seeds"])  # a pre-training and a fine-tuning per seed
+    for command in commands:  # read by the CLI's own parser
+        assert _train_overrides(build_parser().parse_args(["train", *command]))["checkpoint_every"] == preset["eval_every"]
+    assert run_study.main(["--dry-run", "--tasks", "door-cloned", "--checkpoint-every", "0", "--seeds", "0"]) == 0
+    assert "--checkpoint-every" not in capsys.readouterr().out
+    jobs = run_study.make_jobs(protocol, preset, grid, "grid", "all", checkpoint_every=250)
+    assert all(job.args[job.args.index("--checkpoint-every") + 1] == "250" for job in jobs)
 
 
 @pytest.fixture(scope="module")

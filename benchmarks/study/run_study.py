@@ -3,7 +3,8 @@ Run the study's grid (``benchmarks/study/protocol.yml``) as plain ``sb3-road tra
 
 Each (task, backbone, seed) is pre-trained once (``--online-steps 0``); every method then fine-tunes from that saved
 model (``--pretrained``). Runs that already finished are skipped, and a run that a kill left unfinished goes on
-with ``sb3-road train --resume``, so the same command continues an interrupted grid. Fine-tuning runs are ordered
+with ``sb3-road train --resume``, so the same command continues an interrupted grid; each run checkpoints at each
+evaluation (``--checkpoint-every``), so a kill loses at most one evaluation interval. Fine-tuning runs are ordered
 seed by seed (all methods of seed 0 first), so that a partial grid is balanced; ``--order block`` runs each block of
 the protocol over all seeds before the next (the main block's five seeds before the appendix rows).
 
@@ -19,6 +20,7 @@ run at once. Logs go to ``OUT/logs/``; failures are listed in ``OUT/failed.txt``
 
 import argparse
 import os
+import shlex
 import subprocess
 import sys
 import time
@@ -128,14 +130,30 @@ def base_args(protocol: dict, preset: dict, task: str, backbone: str, seed: int)
     return args
 
 
-def make_jobs(protocol: dict, preset: dict, grid: list[tuple[str, str, str, int]], out: str, phase: str) -> list[Job]:
+def make_jobs(
+    protocol: dict, preset: dict, grid: list[tuple[str, str, str, int]], out: str, phase: str, checkpoint_every: int = 0
+) -> list[Job]:
+    """
+    :param checkpoint_every: ``--checkpoint-every`` of every run (steps between two checkpoints, so that a kill
+        loses at most that many steps); 0 leaves the CLI's default (a run under 100,000 steps: only its final one)
+    :return: one pre-training job per (task, backbone, seed) of ``grid``, then (``phase="all"``) one fine-tuning job
+        per cell, each depending on its pre-training
+    """
+    checkpoint = ["--checkpoint-every", str(checkpoint_every)] if checkpoint_every else []
     pretrain: dict[tuple[str, str, int], Job] = {}
     jobs: list[Job] = []
     for task, backbone, _, seed in grid:
         key = (task, backbone, seed)
         if key not in pretrain:
             folder = os.path.join(out, "pretrain", task, backbone, f"s{seed}")
-            args = [*base_args(protocol, preset, task, backbone, seed), "--online-steps", "0", "--mixing", "fixed:0.5"]
+            args = [
+                *base_args(protocol, preset, task, backbone, seed),
+                "--online-steps",
+                "0",
+                "--mixing",
+                "fixed:0.5",
+                *checkpoint,
+            ]
             pretrain[key] = Job(f"pretrain {task} {backbone} s{seed}", folder, args)
             jobs.append(pretrain[key])
     if phase == "pretrain":
@@ -144,7 +162,14 @@ def make_jobs(protocol: dict, preset: dict, grid: list[tuple[str, str, str, int]
         parent = pretrain[(task, backbone, seed)]
         label, mixing, params = method_entry(method)
         folder = os.path.join(out, "finetune", task, backbone, safe(label), f"s{seed}")
-        args = [*base_args(protocol, preset, task, backbone, seed), "--mixing", mixing, "--pretrained", parent.out]
+        args = [
+            *base_args(protocol, preset, task, backbone, seed),
+            "--mixing",
+            mixing,
+            "--pretrained",
+            parent.out,
+            *checkpoint,
+        ]
         for key, value in params.items():
             args += ["-p", f"{key}={value}"]
         if label != mixing:
@@ -203,7 +228,7 @@ def run(jobs: list[Job], workers: int, out: str) -> int:
             os.makedirs(os.path.dirname(job.out), exist_ok=True)
             command = ["sb3-road", "train", *train_args(job), "--num-threads", "1", "--no-progress"]
             log = open(os.path.join(logs, safe(job.name) + ".log"), "w")
-            log.write(" ".join(command) + "\n")
+            log.write(shlex.join(command) + "\n")
             log.flush()
             running[subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=environment)] = (job, time.time())
         if not ready and not running and todo:
@@ -232,6 +257,13 @@ def main(argv: list[str] | None = None) -> int:
         default="seed",
         help="fine-tune seed by seed across the blocks (seed), or block by block, each over all seeds (block)",
     )
+    parser.add_argument(
+        "--checkpoint-every",
+        type=int,
+        metavar="N",
+        help="each run checkpoints every N steps, so a kill loses at most N (default: the preset's eval_every, as a "
+        "sweep's trial; 0: the CLI's default, only a final checkpoint for a run under 100,000 steps)",
+    )
     parser.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     args = parser.parse_args(argv)
     if args.workers < 1:
@@ -243,10 +275,13 @@ def main(argv: list[str] | None = None) -> int:
     grid = cells(protocol, args.tasks, args.backbones, args.methods, args.seeds or preset["seeds"], args.order)
     if not grid:
         raise SystemExit("No run matches the filters.")
-    jobs = make_jobs(protocol, preset, grid, args.out, args.phase)
+    if args.checkpoint_every is not None and args.checkpoint_every < 0:
+        parser.error(f"--checkpoint-every {args.checkpoint_every}: give a number of steps, or 0 for the CLI's default.")
+    every = preset["eval_every"] if args.checkpoint_every is None else args.checkpoint_every
+    jobs = make_jobs(protocol, preset, grid, args.out, args.phase, every)
     if args.dry_run:
         for job in jobs:
-            print("sb3-road train " + " ".join(job.args) + f" --out {job.out}")
+            print(shlex.join(["sb3-road", "train", *job.args, "--out", job.out]))  # quoted: a line runs as printed
         return 0
     return 1 if run(jobs, args.workers, args.out) else 0
 
