@@ -21,6 +21,11 @@ exactly as ``sb3-road train`` resolves its options, and each trial runs :func:`s
 writes its run folder under ``OUT/runs/<cell>``. Everything is checked before Ray starts: every cell's keys, its
 mixing spec, every environment and every dataset.
 
+With ``pretraining: shared`` the cells that differ only in their online phase (the mixing spec and its parameters)
+fine-tune from one offline pre-training: the sweep first runs each distinct pre-training (``online_steps: 0``) as a
+trial of its own, into ``OUT/pretrain/<name>``, then every cell with ``pretrained`` set to it, as
+``sb3-road train --pretrained`` does.
+
 Ray is imported only inside the functions that run the sweep: ``import sb3_road`` and parsing a grid do not load it.
 """
 
@@ -55,7 +60,11 @@ from sb3_road.config import (
 )
 
 #: Keys of a grid file.
-GRID_KEYS = ("base", "name", "imports", "params", "axes")
+GRID_KEYS = ("base", "name", "imports", "params", "axes", "pretraining")
+#: Values of a grid's ``pretraining``: each cell pre-trains itself, or cells that differ only online share one.
+PRETRAINING = ("own", "shared")
+#: Keys that act on the online phase only: cells that differ in nothing else share a pre-training.
+ONLINE_ONLY_KEYS = ("mixing", "mixing_kwargs", "online_steps", "label", "offline_fraction")
 #: Axes with a meaning of their own; any other axis is a configuration key.
 NAMED_AXES = ("task", "algo", "mixing", "seed")
 #: Keys of a task entry besides configuration keys.
@@ -102,6 +111,8 @@ class Grid:
     :param axes: the other axes, name -> values
     :param mixing_parameters: the axes that are parameters of the mixing strategy (``c``, ``window``, ...) rather
         than configuration keys: each value is appended to the cell's mixing spec (``road:c=0.5``)
+    :param pretraining: ``"own"`` (each cell pre-trains offline itself) or ``"shared"`` (cells that differ only in
+        :data:`ONLINE_ONLY_KEYS` fine-tune from one pre-training, see :func:`shared_pretrainings`)
     """
 
     path: str
@@ -112,6 +123,7 @@ class Grid:
     tasks: list[dict[str, Any]] = field(default_factory=list)
     axes: dict[str, list[Any]] = field(default_factory=dict)
     mixing_parameters: list[str] = field(default_factory=list)
+    pretraining: str = "own"
 
     def cells(self) -> list[Cell]:
         """
@@ -223,7 +235,14 @@ def load_grid(path: str | os.PathLike) -> Grid:
     if not isinstance(axes, dict):
         raise ValueError(f"{path}: 'axes' must map axis names to lists of values, not {axes!r}.")
 
+    pretraining = str(content.get("pretraining") or "own")
+    if pretraining not in PRETRAINING:
+        raise ValueError(
+            f"{path}: pretraining {content.get('pretraining')!r}: use 'own' (each cell pre-trains itself) or 'shared' "
+            "(the cells that differ only in their online phase fine-tune from one pre-training)."
+        )
     grid = Grid(path=path, name=name, base=base, imports=[str(module) for module in imports], params=dict(params))
+    grid.pretraining = pretraining
     for axis, values in axes.items():
         if not isinstance(values, list):
             values = [values]
@@ -356,6 +375,53 @@ def check_cells(grid: Grid) -> list[Cell]:
     return cells
 
 
+def shared_pretrainings(grid: Grid, cells: list[Cell]) -> tuple[list[Cell], dict[str, str]]:
+    """
+    The pre-trainings of a grid with ``pretraining: shared``: a cell's pre-training is its configuration with the
+    keys of :data:`ONLINE_ONLY_KEYS` at their defaults (``online_steps: 0``, ``mixing: fixed:0.5``), and cells whose
+    pre-trainings are equal share one. It is named after the cell without its mixing axes
+    (``pretrain-door-cloned-calql-s0``).
+
+    :param grid: the grid
+    :param cells: its cells (:meth:`Grid.cells`)
+    :return: the pre-training cells (in the order of their first user), and for each cell's name the name of the
+        pre-training it fine-tunes from
+    :raises ValueError: for a cell without offline steps, or one that names its own ``pretrained``
+    """
+    pretrainings: dict[str, Cell] = {}
+    of: dict[str, str] = {}
+    online_axes = {"mixing", *grid.mixing_parameters, *ONLINE_ONLY_KEYS}
+    for cell in cells:
+        config = cell.config
+        if config.get("pretrained"):
+            raise ValueError(
+                f"{grid.path}: cell {cell.name} sets pretrained={config['pretrained']!r}, but with pretraining: shared "
+                "the sweep pre-trains each cell itself; remove pretrained, or use pretraining: own."
+            )
+        if int(config.get("offline_steps") or 0) <= 0:
+            raise ValueError(
+                f"{grid.path}: cell {cell.name} has offline_steps={config.get('offline_steps')!r}: pretraining: shared "
+                "needs offline pre-training (offline_steps > 0, algo cql or calql); set it, or use pretraining: own."
+            )
+        pretraining = copy.deepcopy(config)
+        for key in ONLINE_ONLY_KEYS:
+            pretraining[key] = copy.deepcopy(RUN_DEFAULTS[key])
+        pretraining.update(online_steps=0, mixing="fixed:0.5")
+        named = {key: value for key, value in cell.axes.items() if key not in online_axes}
+        named.update({key: config[key] for key in ("algo", "seed")})
+        name = "pretrain-" + cell_name(named)
+        if name in pretrainings and pretrainings[name].config != pretraining:  # a spec that sets offline keys
+            differ = sorted(k for k in pretraining if pretrainings[name].config.get(k) != pretraining[k])
+            first = next(other for other, shared in of.items() if shared == name)
+            raise ValueError(
+                f"{grid.path}: cells {first} and {cell.name} would share the pre-training {name}, but their "
+                f"configurations differ in {', '.join(differ)}, which pre-training uses; use pretraining: own."
+            )
+        pretrainings.setdefault(name, Cell(name=name, axes=named, config=pretraining))
+        of[cell.name] = name
+    return list(pretrainings.values()), of
+
+
 # ---------------------------------------------------------------------------------------------- one trial
 def run_trial(trial_config: dict[str, Any]) -> None:
     """
@@ -388,6 +454,7 @@ def run_trial(trial_config: dict[str, Any]) -> None:
         tune.report({**final_metrics(run_dir), "done": True})
         return
 
+    os.makedirs(os.path.dirname(run_dir), exist_ok=True)  # runs/, or pretrain/ for a shared pre-training
     starts_file = os.path.join(os.path.dirname(run_dir), f".{os.path.basename(run_dir)}.trial.json")
     starts = 1
     if os.path.isfile(starts_file):
@@ -527,11 +594,14 @@ def run_sweep(
     stream = stream or sys.stdout
     grid = load_grid(grid_path)
     cells = check_cells(grid)
+    pretrainings, pretraining_of = shared_pretrainings(grid, cells) if grid.pretraining == "shared" else ([], {})
     if cpus_per_trial <= 0 or gpus_per_trial < 0 or num_threads < 1 or max_failures < 0:
         raise ValueError("--cpus-per-trial must be > 0, --gpus-per-trial >= 0, --num-threads >= 1, max_failures >= 0.")
     out = os.path.abspath(out or os.path.join("runs", "sweeps", grid.name))
-    experiment = os.path.join(out, "tune", grid.name)
-    _check_out(out, experiment, cells, resume)
+    storage = os.path.join(out, "tune")
+    phases = [(f"{grid.name}-pretraining", "pretrain", pretrainings)] if pretrainings else []
+    phases.append((grid.name, "runs", cells))
+    _check_out(out, [os.path.join(storage, name) for name, _, _ in phases], cells, pretrainings, resume)
 
     # Tune's own progress tables and its warning about frequent experiment snapshots (one per checkpoint, which
     # is what makes --resume exact) are turned off: the sweep prints one line per trial instead.
@@ -545,55 +615,88 @@ def run_sweep(
         _check_resources(cpus_per_trial, gpus_per_trial)
         if not resume:
             os.makedirs(os.path.join(out, "runs"), exist_ok=True)
-            _write_sweep_file(out, grid, cells, address, cpus_per_trial, gpus_per_trial, num_threads)
-        specs = [
-            {
-                "name": cell.name,
-                "config": cell.config,
-                "run_dir": os.path.join(out, "runs", cell.name),
-                "imports": grid.imports,
-                "num_threads": num_threads,
-            }
-            for cell in cells
-        ]
-        finished = sum(is_finished(spec["run_dir"]) for spec in specs)
+            _write_sweep_file(out, grid, cells, pretrainings, address, cpus_per_trial, gpus_per_trial, num_threads)
         trainable = tune.with_resources(run_trial, {"cpu": cpus_per_trial, "gpu": gpus_per_trial})
-        if resume:  # Tune's restore: the pending, running and errored trials run, the terminated ones do not
-            print(f"resuming {experiment}: {finished} of {len(cells)} trials finished", file=stream, flush=True)
-            tuner = tune.Tuner.restore(experiment, trainable, resume_unfinished=True, resume_errored=True)
-        else:
-            print(f"{len(cells)} trials -> {out}", file=stream, flush=True)
-            tuner = tune.Tuner(
-                trainable,
-                param_space={"cell": tune.grid_search(specs)},
-                tune_config=tune.TuneConfig(
-                    trial_name_creator=_trial_name, trial_dirname_creator=_trial_name, reuse_actors=True
-                ),
-                run_config=tune.RunConfig(
-                    name=grid.name,
-                    storage_path=os.path.join(out, "tune"),
-                    failure_config=tune.FailureConfig(max_failures=max_failures),
-                    checkpoint_config=tune.CheckpointConfig(num_to_keep=1),
-                    callbacks=[_progress_callback(len(cells))],
-                    verbose=0,
-                ),
-            )
-        tuner.fit()
+        for experiment_name, folder, phase_cells in phases:
+            specs = []
+            for cell in phase_cells:
+                config = cell.config
+                if cell.name in pretraining_of:  # fine-tunes from its shared pre-training
+                    config = {**config, "pretrained": os.path.join(out, "pretrain", pretraining_of[cell.name])}
+                run_dir = os.path.join(out, folder, cell.name)
+                specs.append(
+                    {
+                        "name": cell.name,
+                        "config": config,
+                        "run_dir": run_dir,
+                        "imports": grid.imports,
+                        "num_threads": num_threads,
+                    }
+                )
+            what = "pre-training trials" if folder == "pretrain" else "trials"
+            if folder == "runs" and pretrainings:
+                missing = [cell.name for cell in pretrainings if not is_finished(os.path.join(out, "pretrain", cell.name))]
+                if missing:  # interrupted, or failed: no cell fine-tunes from a pre-training that is not there
+                    print(
+                        f"{len(missing)} pre-training(s) did not finish ({', '.join(missing)}): no trial fine-tunes; see "
+                        f"{os.path.join(out, 'pretrain')}, then run the same command with --resume",
+                        file=stream,
+                        flush=True,
+                    )
+                    break
+            _fit(trainable, specs, storage, experiment_name, what, resume, max_failures, out, stream)
     finally:
         if started:
             ray.shutdown()
-    result = SweepResult(out=out, rows=results_rows(grid, cells, out))
+    result = SweepResult(out=out, rows=results_rows(grid, cells, out, pretraining_of))
     result.tables = write_results(result.rows, out)
     if figures and not result.unfinished:
         result.figures = draw_figures(out, stream)
     return result
 
 
+def _fit(
+    trainable: Any,
+    specs: list[dict[str, Any]],
+    storage: str,
+    name: str,
+    what: str,
+    resume: bool,
+    max_failures: int,
+    out: str,
+    stream: Any,
+) -> None:
+    """Run ``specs`` as the Tune experiment ``storage/name``, or go on with it (``resume`` and it is there)."""
+    from ray import tune
+
+    experiment = os.path.join(storage, name)
+    finished = sum(is_finished(spec["run_dir"]) for spec in specs)
+    if resume and tune.Tuner.can_restore(experiment):  # the pending, running and errored trials run, the terminated not
+        print(f"resuming {experiment}: {finished} of {len(specs)} {what} finished", file=stream, flush=True)
+        tuner = tune.Tuner.restore(experiment, trainable, resume_unfinished=True, resume_errored=True)
+    else:
+        print(f"{len(specs)} {what} -> {out}", file=stream, flush=True)
+        tuner = tune.Tuner(
+            trainable,
+            param_space={"cell": tune.grid_search(specs)},
+            tune_config=tune.TuneConfig(trial_name_creator=_trial_name, trial_dirname_creator=_trial_name, reuse_actors=True),
+            run_config=tune.RunConfig(
+                name=name,
+                storage_path=storage,
+                failure_config=tune.FailureConfig(max_failures=max_failures),
+                checkpoint_config=tune.CheckpointConfig(num_to_keep=1),
+                callbacks=[_progress_callback(len(specs))],
+                verbose=0,
+            ),
+        )
+    tuner.fit()
+
+
 def _trial_name(trial: Any) -> str:
     return str(trial.config["cell"]["name"])
 
 
-def _check_out(out: str, experiment: str, cells: list[Cell], resume: bool) -> None:
+def _check_out(out: str, experiments: list[str], cells: list[Cell], pretrainings: list[Cell], resume: bool) -> None:
     if not resume:
         if os.path.isfile(out) or (os.path.isdir(out) and os.listdir(out)):
             hint = " (it holds a sweep: continue it with --resume)" if os.path.isfile(os.path.join(out, "sweep.yml")) else ""
@@ -601,13 +704,16 @@ def _check_out(out: str, experiment: str, cells: list[Cell], resume: bool) -> No
         return
     from ray import tune
 
-    if not os.path.isfile(os.path.join(out, "sweep.yml")) or not tune.Tuner.can_restore(experiment):
+    # the first experiment is there as soon as the sweep started (with shared pre-training, the pre-trainings')
+    if not os.path.isfile(os.path.join(out, "sweep.yml")) or not tune.Tuner.can_restore(experiments[0]):
         raise ValueError(
-            f"--resume: {out} holds no sweep of this grid (no sweep.yml and {experiment}); run it without --resume."
+            f"--resume: {out} holds no sweep of this grid (no sweep.yml and {experiments[0]}); run it without --resume."
         )
     with open(os.path.join(out, "sweep.yml")) as file:
-        saved = [cell["name"] for cell in (yaml.safe_load(file) or {}).get("cells", [])]
-    if saved != [cell.name for cell in cells]:
+        saved = yaml.safe_load(file) or {}
+    names = [cell["name"] for cell in saved.get("cells", [])]
+    saved_pretrainings = [cell["name"] for cell in saved.get("pretraining_cells", [])]
+    if names != [cell.name for cell in cells] or saved_pretrainings != [cell.name for cell in pretrainings]:
         raise ValueError(f"--resume: the grid's cells differ from those of the sweep in {out}; resume it with its own grid.")
 
 
@@ -669,7 +775,14 @@ def _check_resources(cpus_per_trial: float, gpus_per_trial: float) -> None:
 
 
 def _write_sweep_file(
-    out: str, grid: Grid, cells: list[Cell], address: str | None, cpus: float, gpus: float, num_threads: int
+    out: str,
+    grid: Grid,
+    cells: list[Cell],
+    pretrainings: list[Cell],
+    address: str | None,
+    cpus: float,
+    gpus: float,
+    num_threads: int,
 ) -> None:
     os.makedirs(out, exist_ok=True)
     shutil.copyfile(grid.path, os.path.join(out, "grid.yml"))
@@ -681,8 +794,11 @@ def _write_sweep_file(
         "cpus_per_trial": cpus,
         "gpus_per_trial": gpus,
         "num_threads": num_threads,
+        "pretraining": grid.pretraining,
         "cells": [{"name": cell.name, "axes": cell.axes} for cell in cells],
     }
+    if pretrainings:
+        content["pretraining_cells"] = [{"name": cell.name, "axes": cell.axes} for cell in pretrainings]
     with open(os.path.join(out, "sweep.yml"), "w") as file:
         yaml.safe_dump(content, file, sort_keys=False)
 
@@ -720,10 +836,15 @@ def _progress_callback(total: int) -> Any:
 
 
 # ---------------------------------------------------------------------------------------------- results
-def results_rows(grid: Grid, cells: list[Cell], out: str) -> list[dict[str, Any]]:
+def results_rows(
+    grid: Grid, cells: list[Cell], out: str, pretraining_of: dict[str, str] | None = None
+) -> list[dict[str, Any]]:
     """
+    :param pretraining_of: with shared pre-training, the name of each cell's pre-training (under ``OUT/pretrain/``)
     :return: one row per cell: name, the axes (task with its env and dataset), status, the final, area-under-curve
-        and best normalized scores, online steps, wall time, restarts and the run folder
+        and best normalized scores, online steps, wall time, restarts and the run folder; with shared pre-training
+        also the pre-training's folder and its score (``pretrained_normalized_score``, the score the fine-tuning
+        starts from)
     """
     rows = []
     for cell in cells:
@@ -736,6 +857,12 @@ def results_rows(grid: Grid, cells: list[Cell], out: str) -> list[dict[str, Any]
             if key not in NAMED_AXES:
                 row[key] = _short(cell.axes[key])
         row.update(dict.fromkeys(RESULT_COLUMNS))
+        if pretraining_of:
+            pretrain_dir = os.path.join(out, "pretrain", pretraining_of[cell.name])
+            row["pretraining"] = pretrain_dir
+            row["pretrained_normalized_score"] = (
+                final_metrics(pretrain_dir)["final_normalized_score"] if is_finished(pretrain_dir) else None
+            )
         if is_finished(run_dir):
             row.update(final_metrics(run_dir))
             row["status"] = "finished"

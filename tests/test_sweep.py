@@ -16,7 +16,7 @@ from tests.conftest import POINT_ENV_ID, make_point_dataset
 
 from sb3_road.cli import main
 from sb3_road.config import resolve_config
-from sb3_road.sweep import area_under_curve, load_grid, run_sweep
+from sb3_road.sweep import ONLINE_ONLY_KEYS, area_under_curve, load_grid, run_sweep, shared_pretrainings
 
 ray = pytest.importorskip("ray")
 
@@ -98,8 +98,11 @@ def test_task_names_and_a_grid_without_task_axis(grid_dir):
                                                   ("study-cpu", 330, "calql")])  # fmt: skip
 def test_experiment_grid_files_resolve(name, n_cells, algo):
     # their datasets are not in the test's Minari store: the cells resolve, the datasets are checked by the sweep
-    cells = load_grid(os.path.join(REPO, "zoo_configs", "experiments", f"{name}.yml")).cells()
+    grid = load_grid(os.path.join(REPO, "zoo_configs", "experiments", f"{name}.yml"))
+    cells = grid.cells()
     assert len(cells) == n_cells and len({cell.name for cell in cells}) == n_cells
+    # the methods of a task and seed fine-tune from one pre-training
+    assert grid.pretraining == "shared" and len(shared_pretrainings(grid, cells)[0]) == n_cells // len(grid.axes["mixing"])
     assert {cell.config["algo"] for cell in cells} == {algo}
     # the paper's figures run ROAD as this library reads it; the study runs both readings of Eq. 3, named in full
     roads = {"road"} if name.startswith("paper") else {"road:bonus=paper", "road:bonus=ucb1"}
@@ -111,6 +114,44 @@ def test_experiment_grid_files_resolve(name, n_cells, algo):
         assert ("sb3_road/door-cloned-v0", 20_000, 1_000_000) in steps
     else:
         assert {dataset for dataset, _, _ in steps} >= {"sb3_road/door-cloned-low-v0", "sb3_road/pointmaze-large-diverse-v0"}
+
+
+def test_cells_that_differ_only_online_share_one_pretraining(grid_dir):
+    path = grid_dir({"task": two_tasks(grid_dir.dir), "mixing": ["road", "fixed:0.3"], "c": [0.5, 1], "seed": [0, 1],
+                     "gamma": [0.9, 0.99]}, pretraining="shared")  # fmt: skip
+    grid = load_grid(path)
+    cells = grid.cells()
+    pretrainings, of = shared_pretrainings(grid, cells)
+    # one per task, gamma (pre-training uses it) and seed; not per mixing spec or c
+    assert len(cells) == 2 * 2 * 2 * 2 * 2 and len(pretrainings) == 2 * 2 * 2
+    by_name = {cell.name: cell for cell in pretrainings}
+    assert of["point-a-calql-road_c=0.5-gamma=0.9-s1"] == of["point-a-calql-fixed:0.3_c=1-gamma=0.9-s1".replace(":", "_")]
+    assert of["point-a-calql-road_c=0.5-gamma=0.9-s1"] == "pretrain-point-a-calql-gamma=0.9-s1"
+    for cell in cells:
+        pretraining = by_name[of[cell.name]].config
+        assert pretraining["online_steps"] == 0 and pretraining["mixing"] == "fixed:0.5"
+        # everything but the online phase is the cell's own: the same offline steps, networks, seed, dataset, gamma
+        assert {k: v for k, v in pretraining.items() if k not in ONLINE_ONLY_KEYS} == {
+            k: v for k, v in cell.config.items() if k not in ONLINE_ONLY_KEYS
+        }
+    assert {cell.config["offline_steps"] for cell in pretrainings} == {BASE["offline_steps"]}
+
+
+@pytest.mark.parametrize("case", ["unknown value", "no offline steps", "own pretrained"])
+def test_bad_shared_pretraining_fails_before_any_trial(grid_dir, capsys, case):
+    task = two_tasks(grid_dir.dir)[0]
+    axes, keys, message = {
+        "unknown value": ({"mixing": ["road"]}, {"pretraining": "shard"}, "pretraining 'shard': use 'own'"),
+        "no offline steps": ({"mixing": ["road"]}, {"pretraining": "shared", "params": {"offline_steps": 0}},
+                             "has offline_steps=0: pretraining: shared needs offline pre-training"),
+        "own pretrained": ({"mixing": ["road"]}, {"pretraining": "shared", "params": {"pretrained": "somewhere"}},
+                           "sets pretrained='somewhere', but with pretraining: shared"),
+    }[case]  # fmt: skip
+    out = grid_dir.dir / "out"
+    assert main(["sweep", grid_dir({"task": [task], **axes}, **keys), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("sb3-road sweep: error:") and "\n" not in err and message in err
+    assert not out.exists()
 
 
 def test_ray_is_imported_only_to_run_a_sweep(grid_dir):
@@ -231,6 +272,47 @@ def test_gpus_per_trial_without_gpu(ray_cluster, grid_dir, capsys):
     err = capsys.readouterr().err.strip()
     assert "--gpus-per-trial 1, but the Ray cluster has 0 GPUs" in err and "\n" not in err
     assert not (out / "runs").exists()
+
+
+@pytest.mark.xdist_group("ray")
+def test_a_shared_pretraining_runs_once_and_every_method_fine_tunes_from_it(ray_cluster, grid_dir):
+    path = grid_dir({"task": two_tasks(grid_dir.dir)[:1], "mixing": ["road", "fixed:0.3"]}, name="shared.yml",
+                    pretraining="shared", params={"online_steps": 100, "eval_every": 50})  # fmt: skip
+    out = grid_dir.dir / "sweep"
+    result = run_sweep(path, out=str(out), figures=False)
+    assert not result.unfinished
+    pretraining = out / "pretrain" / "pretrain-point-a-calql-s0"
+    assert os.listdir(out / "pretrain") == [pretraining.name]
+    summary = yaml.safe_load((pretraining / "summary.yml").read_text())
+    assert summary["online_steps"] == 0 and summary["offline_steps"] == BASE["offline_steps"]
+    pretrained_eval = [row for row in _read_rows(pretraining / "progress.csv") if row.get("eval/mean_reward")][-1]
+    names = ["point-a-calql-road-s0", "point-a-calql-fixed_0.3-s0"]
+    assert sorted(os.listdir(out / "runs")) == sorted(names)
+    for name, row in zip(names, result.rows):
+        run_dir = out / "runs" / name
+        assert row["name"] == name and row["pretraining"] == str(pretraining)
+        assert row["pretrained_normalized_score"] == float(pretrained_eval["eval/normalized_score"])
+        assert yaml.safe_load((run_dir / "config.yml").read_text())["pretrained"] == str(pretraining)
+        # the fine-tuning starts from the pre-trained weights (its step-0 evaluation is the pre-training's, episode by
+        # episode seeded alike) and trains no offline step of its own
+        evals = [r for r in _read_rows(run_dir / "progress.csv") if r.get("eval/mean_reward")]
+        assert evals[0]["eval/mean_reward"] == pretrained_eval["eval/mean_reward"]
+        # a run that pre-trains logs its offline gradient steps (as the pre-training did); this one has none
+        assert "time/offline_gradient_steps" not in _read_rows(run_dir / "progress.csv")[0]
+        assert "time/offline_gradient_steps" in _read_rows(pretraining / "progress.csv")[0]
+        assert _eval_steps(run_dir) == [0, 50, 100]
+    saved = yaml.safe_load((out / "sweep.yml").read_text())
+    assert saved["pretraining"] == "shared" and [c["name"] for c in saved["pretraining_cells"]] == [pretraining.name]
+    header = _read_rows(out / "results.csv")[0]
+    assert header["pretraining"] == str(pretraining) and header["status"] == "finished"
+    # stopped between the two phases (the fine-tunings' experiment not begun): --resume keeps the pre-training and
+    # runs the fine-tunings
+    stamp = os.stat(pretraining / "summary.yml").st_mtime_ns
+    shutil.rmtree(out / "runs")
+    shutil.rmtree(out / "tune" / "shared")
+    resumed = run_sweep(path, out=str(out), figures=False, resume=True)
+    assert not resumed.unfinished and sorted(os.listdir(out / "runs")) == sorted(names)
+    assert os.stat(pretraining / "summary.yml").st_mtime_ns == stamp
 
 
 # expensive: in the parallel default suite on 2 loaded cores the SIGINT did not stop Tune before both trials ended (it

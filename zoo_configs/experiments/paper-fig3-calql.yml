@@ -1,6 +1,7 @@
 # Figure 3 of the paper: Cal-QL with each offline-data replay method, at the paper's scale.
 #
-# 7 tasks x 10 methods x 4 seeds = 280 runs. The step counts are the paper's (Appendix A), from zoo_configs/calql.yml:
+# 7 tasks x 10 methods x 4 seeds = 280 runs, fine-tuned from 7 x 4 = 28 offline pre-trainings (`pretraining: shared`:
+# the 10 methods of a task and seed start from one pre-trained model, as in the study). The step counts are the paper's (Appendix A), from zoo_configs/calql.yml:
 # AntMaze 1M offline gradient steps + 1M online env steps, Adroit 20k + 1M, kitchen 500k + 1.25M.
 # The D4RL datasets must already be in the local Minari store (nothing is downloaded); the Adroit binary
 # datasets are made here: sb3-road collect door-cloned relocate-cloned pen-cloned.
@@ -11,6 +12,7 @@
 # Results: runs/sweeps/paper-fig3-calql/{results.csv,figures/curves.png,figures/aggregate.png,runs/<trial>/}.
 base: ../calql.yml
 name: paper-fig3-calql
+pretraining: shared
 params:
   eval_every: 10000
   eval_episodes: 20

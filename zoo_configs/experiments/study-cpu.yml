@@ -1,6 +1,7 @@
 # A sweep form of the study's main block (issue 10). The study's committed results (benchmarks/study/) come from
-# benchmarks/study/run_study.py with protocol.yml's `cpu` preset instead: that one pre-trains each (task, seed) once
-# and fine-tunes every method from it, and sets its own steps and networks; this grid pre-trains in every trial.
+# benchmarks/study/run_study.py with protocol.yml's `cpu` preset instead, which sets its own steps and networks.
+# Like it, this grid pre-trains each (task, seed) once and fine-tunes every method from that model
+# (`pretraining: shared`: 30 pre-training trials, then the 330 runs).
 # Cal-QL on the six local tasks, the paper's baselines, ROAD as printed (`road:bonus=paper`)
 # and ROAD with UCB1's logarithmic bonus (`road:bonus=ucb1`, what `road` means), 5 seeds: 6 x 11 x 5 = 330 runs.
 # The step counts and network sizes are zoo_configs/calql-cpu.yml's; the study's protocol sets its own in `params`.
@@ -10,6 +11,7 @@
 # Results: runs/sweeps/study-cpu/{results.csv,figures/,runs/<trial>/}.
 base: ../calql-cpu.yml
 name: study-cpu
+pretraining: shared
 params:
   eval_every: 500
   eval_episodes: 20
