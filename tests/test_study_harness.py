@@ -74,6 +74,37 @@ def test_every_run_checkpoints_at_each_evaluation_unless_told_otherwise(run_stud
     assert all(job.args[job.args.index("--checkpoint-every") + 1] == "250" for job in jobs)
 
 
+def test_the_sweep_grid_of_the_study_runs_the_configurations_of_run_study(run_study):
+    # zoo_configs/experiments/study-cpu.yml is the protocol's Cal-QL main block as a sweep: every cell and every shared
+    # pre-training must resolve to what `sb3-road train` resolves run_study.py's command for it to
+    from sb3_road.cli import _train_overrides, build_parser
+    from sb3_road.config import resolve_config
+    from sb3_road.sweep import load_grid, shared_pretrainings
+
+    grid = load_grid(os.path.join(ROOT, "zoo_configs", "experiments", "study-cpu.yml"))
+    cells = grid.cells()
+    pretrainings, pretraining_of = shared_pretrainings(grid, cells)
+    protocol, preset = run_study.load_protocol(os.path.join(ROOT, "benchmarks", "study", "protocol.yml"), "cpu")
+    main_block = next(block for block in protocol["grid"] if block["methods"] == "main" and block["backbones"] == ["calql"])
+    study = run_study.cells(protocol, main_block["tasks"], ["calql"], protocol["methods"]["main"], preset["seeds"])
+    jobs = {job.name: job for job in run_study.make_jobs(protocol, preset, study, "grid", "all", preset["eval_every"])}
+
+    def resolved(job):
+        args = build_parser().parse_args(["train", *job.args, "--out", job.out])
+        config = resolve_config(args.config, _train_overrides(args), args.env, use_domain_defaults=True)
+        return {key: value for key, value in config.items() if key != "pretrained"}
+
+    assert len(cells) == len(jobs) - len(pretrainings) == 7 * 11 * 5 and len(pretrainings) == 7 * 5
+    for cell in cells:
+        job = jobs[f"finetune {cell.config['task']} calql {cell.config['mixing']} s{cell.config['seed']}"]
+        assert {key: value for key, value in cell.config.items() if key != "pretrained"} == resolved(job), cell.name
+        assert job.depends_on.name == f"pretrain {cell.config['task']} calql s{cell.config['seed']}"
+        assert pretraining_of[cell.name] == f"pretrain-{cell.config['task']}-calql-s{cell.config['seed']}"
+    for pretraining in pretrainings:
+        job = jobs[f"pretrain {pretraining.config['task']} calql s{pretraining.config['seed']}"]
+        assert pretraining.config == {**resolved(job), "pretrained": None}, pretraining.name
+
+
 @pytest.fixture(scope="module")
 def summarize():
     yield _load_script("summarize")

@@ -95,7 +95,7 @@ def test_task_names_and_a_grid_without_task_axis(grid_dir):
 
 
 @pytest.mark.parametrize("name, n_cells, algo", [("paper-fig3-calql", 280, "calql"), ("paper-fig4-cql", 280, "cql"),
-                                                  ("study-cpu", 330, "calql")])  # fmt: skip
+                                                  ("study-cpu", 385, "calql")])  # fmt: skip
 def test_experiment_grid_files_resolve(name, n_cells, algo):
     # their datasets are not in the test's Minari store: the cells resolve, the datasets are checked by the sweep
     grid = load_grid(os.path.join(REPO, "zoo_configs", "experiments", f"{name}.yml"))
