@@ -57,7 +57,7 @@ def test_a_killed_run_is_resumed_and_a_new_one_started(run_study, tmp_path):
     assert run_study.finished(fixed.out)
 
 
-def test_every_run_checkpoints_at_each_evaluation_unless_told_otherwise(run_study, capsys):
+def test_every_run_checkpoints_at_each_evaluation_unless_told_otherwise(run_study, tmp_path, capsys):
     # a session's end kills the two runs in flight: without checkpoints a 10,000-step door run began again from 0
     from sb3_road.cli import _train_overrides, build_parser
 
@@ -70,8 +70,15 @@ def test_every_run_checkpoints_at_each_evaluation_unless_told_otherwise(run_stud
         assert _train_overrides(build_parser().parse_args(["train", *command]))["checkpoint_every"] == preset["eval_every"]
     assert run_study.main(["--dry-run", "--tasks", "door-cloned", "--checkpoint-every", "0", "--seeds", "0"]) == 0
     assert "--checkpoint-every" not in capsys.readouterr().out
-    jobs = run_study.make_jobs(protocol, preset, grid, "grid", "all", checkpoint_every=250)
+    jobs = run_study.make_jobs(protocol, preset, grid, str(tmp_path), "all", checkpoint_every=250)
     assert all(job.args[job.args.index("--checkpoint-every") + 1] == "250" for job in jobs)
+    # a run killed before it had checkpoints is resumed with them (a key that --resume may change)
+    _touch(jobs[-1].out, "config.yml", "progress.csv", "RUNNING")
+    args = build_parser().parse_args(["train", *run_study.train_args(jobs[-1])])
+    assert args.resume == jobs[-1].out and _train_overrides(args) == {"checkpoint_every": 250}
+    from sb3_road.training import RESUMABLE_KEYS
+
+    assert "checkpoint_every" in RESUMABLE_KEYS
 
 
 def test_the_sweep_grid_of_the_study_runs_the_configurations_of_run_study(run_study):

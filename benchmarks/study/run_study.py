@@ -185,9 +185,12 @@ def make_jobs(
 def train_args(job: Job) -> list[str]:
     """
     :return: the ``sb3-road train`` arguments of ``job``: ``--resume`` for a run that a kill left unfinished (it goes
-        on from its last checkpoint, or from the start when it has none), else the job's own arguments
+        on from its last checkpoint, or from the start when it has none; with the job's ``--checkpoint-every``, which
+        a resumed run may change, so that a run begun without checkpoints gets them), else the job's own arguments
     """
     if is_unfinished_run(job.out):
+        if "--checkpoint-every" in job.args:
+            return ["--resume", job.out, "--checkpoint-every", job.args[job.args.index("--checkpoint-every") + 1]]
         return ["--resume", job.out]
     return [*job.args, "--out", job.out]
 
