@@ -63,8 +63,21 @@ from sb3_road.config import (
 GRID_KEYS = ("base", "name", "imports", "params", "axes", "pretraining")
 #: Values of a grid's ``pretraining``: each cell pre-trains itself, or cells that differ only online share one.
 PRETRAINING = ("own", "shared")
-#: Keys that act on the online phase only: cells that differ in nothing else share a pre-training.
-ONLINE_ONLY_KEYS = ("mixing", "mixing_kwargs", "online_steps", "label", "offline_fraction")
+#: Keys that act on the online phase only: cells that differ in nothing else share a pre-training. The PEX keys too:
+#: the policy expands when fine-tuning starts, and a model pre-trained with or without it has the same parameters.
+ONLINE_ONLY_KEYS = (
+    "mixing",
+    "mixing_kwargs",
+    "online_steps",
+    "label",
+    "offline_fraction",
+    "policy_expansion",
+    "pex_inv_temperature",
+    "pex_backup",
+)
+#: Keys that change when and what a run saves, not what it learns (``tests/test_kill_resume.py``): a pre-training
+#: takes its first user's.
+NOT_LEARNED_KEYS = ("checkpoint_every",)
 #: Axes with a meaning of their own; any other axis is a configuration key.
 NAMED_AXES = ("task", "algo", "mixing", "seed")
 #: Keys of a task entry besides configuration keys.
@@ -377,10 +390,10 @@ def check_cells(grid: Grid) -> list[Cell]:
 
 def shared_pretrainings(grid: Grid, cells: list[Cell]) -> tuple[list[Cell], dict[str, str]]:
     """
-    The pre-trainings of a grid with ``pretraining: shared``: a cell's pre-training is its configuration with the
-    keys of :data:`ONLINE_ONLY_KEYS` at their defaults (``online_steps: 0``, ``mixing: fixed:0.5``), and cells whose
-    pre-trainings are equal share one. It is named after the cell without its mixing axes
-    (``pretrain-door-cloned-calql-s0``).
+    The pre-trainings of a grid with ``pretraining: shared``: a cell's pre-training is its configuration with
+    ``online_steps: 0``, ``mixing: fixed:0.5`` and the other keys of :data:`ONLINE_ONLY_KEYS` at their defaults, and
+    cells whose pre-trainings are equal (but for :data:`NOT_LEARNED_KEYS`) share one. It is named after the cell
+    without its online axes (``pretrain-door-cloned-calql-s0``).
 
     :param grid: the grid
     :param cells: its cells (:meth:`Grid.cells`)
@@ -396,7 +409,7 @@ def shared_pretrainings(grid: Grid, cells: list[Cell]) -> tuple[list[Cell], dict
         if config.get("pretrained"):
             raise ValueError(
                 f"{grid.path}: cell {cell.name} sets pretrained={config['pretrained']!r}, but with pretraining: shared "
-                "the sweep pre-trains each cell itself; remove pretrained, or use pretraining: own."
+                "the sweep makes the pre-trainings itself; remove pretrained, or use pretraining: own."
             )
         if int(config.get("offline_steps") or 0) <= 0:
             raise ValueError(
@@ -404,14 +417,17 @@ def shared_pretrainings(grid: Grid, cells: list[Cell]) -> tuple[list[Cell], dict
                 "needs offline pre-training (offline_steps > 0, algo cql or calql); set it, or use pretraining: own."
             )
         pretraining = copy.deepcopy(config)
-        for key in ONLINE_ONLY_KEYS:
-            pretraining[key] = copy.deepcopy(RUN_DEFAULTS[key])
+        for key in ONLINE_ONLY_KEYS:  # run keys at their defaults, algorithm arguments left to the algorithm's
+            if key in RUN_DEFAULTS:
+                pretraining[key] = copy.deepcopy(RUN_DEFAULTS[key])
+            else:
+                pretraining.pop(key, None)
         pretraining.update(online_steps=0, mixing="fixed:0.5")
         named = {key: value for key, value in cell.axes.items() if key not in online_axes}
         named.update({key: config[key] for key in ("algo", "seed")})
         name = "pretrain-" + cell_name(named)
-        if name in pretrainings and pretrainings[name].config != pretraining:  # a spec that sets offline keys
-            differ = sorted(k for k in pretraining if pretrainings[name].config.get(k) != pretraining[k])
+        if name in pretrainings and _learned(pretrainings[name].config) != _learned(pretraining):  # a safeguard
+            differ = sorted(k for k in _learned(pretraining) if pretrainings[name].config.get(k) != pretraining[k])
             first = next(other for other, shared in of.items() if shared == name)
             raise ValueError(
                 f"{grid.path}: cells {first} and {cell.name} would share the pre-training {name}, but their "
@@ -420,6 +436,10 @@ def shared_pretrainings(grid: Grid, cells: list[Cell]) -> tuple[list[Cell], dict
         pretrainings.setdefault(name, Cell(name=name, axes=named, config=pretraining))
         of[cell.name] = name
     return list(pretrainings.values()), of
+
+
+def _learned(config: dict[str, Any]) -> dict[str, Any]:
+    return {key: value for key, value in config.items() if key not in NOT_LEARNED_KEYS}
 
 
 # ---------------------------------------------------------------------------------------------- one trial
@@ -453,6 +473,11 @@ def run_trial(trial_config: dict[str, Any]) -> None:
     if is_run_dir(run_dir):  # finished before its worker died, or before the sweep was interrupted
         tune.report({**final_metrics(run_dir), "done": True})
         return
+    if spec.get("shared_pretraining") and not is_run_dir(spec["config"]["pretrained"]):
+        raise RuntimeError(
+            f"the pre-training this cell fine-tunes from, {spec['config']['pretrained']}, did not finish (see its trial "
+            "in the sweep's pre-training experiment); `sb3-road sweep ... --resume` runs it again, then this cell."
+        )
 
     os.makedirs(os.path.dirname(run_dir), exist_ok=True)  # runs/, or pretrain/ for a shared pre-training
     starts_file = os.path.join(os.path.dirname(run_dir), f".{os.path.basename(run_dir)}.trial.json")
@@ -578,7 +603,8 @@ def run_sweep(
 
     :param grid_path: the grid file
     :param out: the sweep's folder (default ``runs/sweeps/<name>``): ``runs/<cell>/`` (the run folders),
-        ``tune/<name>/`` (Tune's experiment and checkpoints), ``results.csv``, ``figures/``, ``sweep.yml``
+        ``tune/<name>/`` (Tune's experiment and checkpoints), ``results.csv``, ``figures/``, ``sweep.yml``; with
+        ``pretraining: shared`` also ``pretrain/<pre-training>/`` and ``tune/<name>-pretraining/``
     :param address: a Ray cluster (``auto``, ``HOST:PORT``, ``ray://HOST:PORT``); None starts Ray in this process
         (when Ray is not already initialized)
     :param num_cpus: CPUs of the embedded Ray (default: all of this machine's)
@@ -631,20 +657,21 @@ def run_sweep(
                         "run_dir": run_dir,
                         "imports": grid.imports,
                         "num_threads": num_threads,
+                        "shared_pretraining": cell.name in pretraining_of,
                     }
                 )
             what = "pre-training trials" if folder == "pretrain" else "trials"
-            if folder == "runs" and pretrainings:
-                missing = [cell.name for cell in pretrainings if not is_finished(os.path.join(out, "pretrain", cell.name))]
-                if missing:  # interrupted, or failed: no cell fine-tunes from a pre-training that is not there
-                    print(
-                        f"{len(missing)} pre-training(s) did not finish ({', '.join(missing)}): no trial fine-tunes; see "
-                        f"{os.path.join(out, 'pretrain')}, then run the same command with --resume",
-                        file=stream,
-                        flush=True,
-                    )
+            results = _fit(trainable, specs, storage, experiment_name, what, resume, max_failures, out, stream)
+            if folder == "pretrain":
+                failed = {result.config["cell"]["name"] for result in results if result.error is not None}
+                stopped = [spec["name"] for spec in specs if not is_finished(spec["run_dir"]) and spec["name"] not in failed]
+                if stopped:  # interrupted (Ctrl-C): the fine-tunings wait for --resume
+                    print(f"stopped before the pre-trainings {', '.join(stopped)} finished: no trial fine-tunes; run "
+                          "the same command with --resume", file=stream, flush=True)  # fmt: skip
                     break
-            _fit(trainable, specs, storage, experiment_name, what, resume, max_failures, out, stream)
+                if failed:  # the other cells fine-tune; these fail at once, and --resume runs them again
+                    print(f"{len(failed)} pre-training(s) failed ({', '.join(sorted(failed))}): the cells that fine-tune "
+                          "from them fail too; --resume retries both", file=stream, flush=True)  # fmt: skip
     finally:
         if started:
             ray.shutdown()
@@ -665,8 +692,12 @@ def _fit(
     max_failures: int,
     out: str,
     stream: Any,
-) -> None:
-    """Run ``specs`` as the Tune experiment ``storage/name``, or go on with it (``resume`` and it is there)."""
+) -> Any:
+    """
+    Run ``specs`` as the Tune experiment ``storage/name``, or go on with it (``resume`` and it is there).
+
+    :return: Tune's ``ResultGrid``
+    """
     from ray import tune
 
     experiment = os.path.join(storage, name)
@@ -689,7 +720,7 @@ def _fit(
                 verbose=0,
             ),
         )
-    tuner.fit()
+    return tuner.fit()
 
 
 def _trial_name(trial: Any) -> str:
@@ -704,6 +735,15 @@ def _check_out(out: str, experiments: list[str], cells: list[Cell], pretrainings
         return
     from ray import tune
 
+    if os.path.isfile(os.path.join(out, "sweep.yml")):
+        with open(os.path.join(out, "sweep.yml")) as file:
+            mode = (yaml.safe_load(file) or {}).get("pretraining", "own")  # a sweep from before the key: own
+        wanted = "shared" if pretrainings else "own"
+        if mode != wanted:
+            raise ValueError(
+                f"--resume: the sweep in {out} ran with pretraining: {mode}, this grid has pretraining: {wanted}; resume "
+                f"with the grid as it was (pretraining: {mode}), or start a new sweep in another --out."
+            )
     # the first experiment is there as soon as the sweep started (with shared pre-training, the pre-trainings')
     if not os.path.isfile(os.path.join(out, "sweep.yml")) or not tune.Tuner.can_restore(experiments[0]):
         raise ValueError(

@@ -176,7 +176,14 @@ def test_checkpoints_leave_the_run_unchanged(tmp_path):
         args = run_args(dataset, out, 300, 150)
         args[args.index("--checkpoint-every") + 1] = every
         assert main(args) == 0
-    assert len(os.listdir(runs["25"] / "checkpoints")) >= 1
+    # the checkpointed run did checkpoint: its pre-training ran in chunks of 25 steps, one logged row each
+    for every, out in runs.items():
+        assert yaml.safe_load(open(out / "config.yml"))["checkpoint_every"] == int(every)
+    offline_rows = {
+        every: sum(1 for row in csv.DictReader(open(out / "progress.csv")) if row.get("time/offline_gradient_steps"))
+        for every, out in runs.items()
+    }
+    assert offline_rows["25"] >= 300 // 25 > offline_rows["0"]
     reference, checkpointed = final_weights(runs["0"]), final_weights(runs["25"])
     assert reference.keys() == checkpointed.keys() and all(th.equal(reference[k], checkpointed[k]) for k in reference)
     buffers = [online_buffer(out) for out in runs.values()]

@@ -1,6 +1,7 @@
 """`sb3-road sweep`: grid files, their checks, and real Ray Tune sweeps of tiny Cal-QL runs on PointEnv."""
 
 import csv
+import io
 import json
 import os
 import shutil
@@ -16,7 +17,7 @@ from tests.conftest import POINT_ENV_ID, make_point_dataset
 
 from sb3_road.cli import main
 from sb3_road.config import resolve_config
-from sb3_road.sweep import ONLINE_ONLY_KEYS, area_under_curve, load_grid, run_sweep, shared_pretrainings
+from sb3_road.sweep import ONLINE_ONLY_KEYS, area_under_curve, check_cells, load_grid, run_sweep, shared_pretrainings
 
 ray = pytest.importorskip("ray")
 
@@ -117,24 +118,41 @@ def test_experiment_grid_files_resolve(name, n_cells, algo):
 
 
 def test_cells_that_differ_only_online_share_one_pretraining(grid_dir):
-    path = grid_dir({"task": two_tasks(grid_dir.dir), "mixing": ["road", "fixed:0.3"], "c": [0.5, 1], "seed": [0, 1],
-                     "gamma": [0.9, 0.99]}, pretraining="shared")  # fmt: skip
+    # online_steps 200 and 200,000: other checkpoint intervals, which change nothing learned; PEX acts online only
+    path = grid_dir({"task": two_tasks(grid_dir.dir), "mixing": ["road", "discounted-ucb"], "c": [0.5, 1], "seed": [0, 1],
+                     "gamma": [0.9, 0.99], "online_steps": [200, 200_000], "policy_expansion": [False, True]},
+                    pretraining="shared")  # fmt: skip
     grid = load_grid(path)
-    cells = grid.cells()
+    cells = check_cells(grid)  # a grid that a sweep runs (every spec takes c)
     pretrainings, of = shared_pretrainings(grid, cells)
-    # one per task, gamma (pre-training uses it) and seed; not per mixing spec or c
-    assert len(cells) == 2 * 2 * 2 * 2 * 2 and len(pretrainings) == 2 * 2 * 2
+    # one per task, gamma (pre-training uses it) and seed; not per mixing spec, c, online_steps or PEX
+    assert len(cells) == 2 * 2 * 2 * 2 * 2 * 2 * 2 and len(pretrainings) == 2 * 2 * 2
     by_name = {cell.name: cell for cell in pretrainings}
-    assert of["point-a-calql-road_c=0.5-gamma=0.9-s1"] == of["point-a-calql-fixed:0.3_c=1-gamma=0.9-s1".replace(":", "_")]
-    assert of["point-a-calql-road_c=0.5-gamma=0.9-s1"] == "pretrain-point-a-calql-gamma=0.9-s1"
+    a_cell, another = "point-a-calql-road_c=0.5-gamma=0.9-online_steps=200-policy_expansion=False-s1", (
+        "point-a-calql-discounted-ucb_c=1-gamma=0.9-online_steps=200000-policy_expansion=True-s1"
+    )
+    assert of[a_cell] == of[another] == "pretrain-point-a-calql-gamma=0.9-s1"
+    assert "policy_expansion" not in by_name[of[a_cell]].config  # the algorithm's default: no expansion
     for cell in cells:
         pretraining = by_name[of[cell.name]].config
         assert pretraining["online_steps"] == 0 and pretraining["mixing"] == "fixed:0.5"
         # everything but the online phase is the cell's own: the same offline steps, networks, seed, dataset, gamma
-        assert {k: v for k, v in pretraining.items() if k not in ONLINE_ONLY_KEYS} == {
-            k: v for k, v in cell.config.items() if k not in ONLINE_ONLY_KEYS
+        skip = (*ONLINE_ONLY_KEYS, "checkpoint_every")
+        assert {k: v for k, v in pretraining.items() if k not in skip} == {
+            k: v for k, v in cell.config.items() if k not in skip
         }
     assert {cell.config["offline_steps"] for cell in pretrainings} == {BASE["offline_steps"]}
+
+
+def test_resume_refuses_a_grid_whose_pretraining_differs_from_the_sweeps(grid_dir, capsys):
+    out = grid_dir.dir / "out"
+    out.mkdir()
+    (out / "sweep.yml").write_text(yaml.safe_dump({"name": "grid", "cells": []}))  # a sweep from before the key: own
+    path = grid_dir({"mixing": ["road"]}, pretraining="shared")
+    assert main(["sweep", path, "--out", str(out), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "ran with pretraining: own, this grid has pretraining: shared" in err
+    assert sorted(os.listdir(out)) == ["sweep.yml"]
 
 
 @pytest.mark.parametrize("case", ["unknown value", "no offline steps", "own pretrained"])
@@ -313,6 +331,27 @@ def test_a_shared_pretraining_runs_once_and_every_method_fine_tunes_from_it(ray_
     resumed = run_sweep(path, out=str(out), figures=False, resume=True)
     assert not resumed.unfinished and sorted(os.listdir(out / "runs")) == sorted(names)
     assert os.stat(pretraining / "summary.yml").st_mtime_ns == stamp
+
+
+@pytest.mark.xdist_group("ray")
+def test_a_failed_pretraining_fails_its_cells_only(ray_cluster, grid_dir):
+    # point-b's bound on the Q-values stops its pre-training (the divergence guard): point-a's cells still fine-tune
+    tasks = two_tasks(grid_dir.dir)
+    tasks[1].update(max_q=1e-6, online_steps=50)
+    path = grid_dir({"task": tasks, "mixing": ["fixed:0.3"]}, name="failing.yml", pretraining="shared",
+                    params={"online_steps": 50, "eval_every": 50})  # fmt: skip
+    out = grid_dir.dir / "sweep"
+    lines = io.StringIO()
+    result = run_sweep(path, out=str(out), figures=False, max_failures=0, stream=lines)
+    assert result.unfinished == ["point-b-calql-fixed_0.3-s0"]
+    assert "1 pre-training(s) failed (pretrain-point-b-calql-s0)" in lines.getvalue()
+    rows = {row["name"]: row for row in result.rows}
+    assert rows["point-a-calql-fixed_0.3-s0"]["status"] == "finished"
+    assert rows["point-b-calql-fixed_0.3-s0"]["pretrained_normalized_score"] is None
+    assert not (out / "runs" / "point-b-calql-fixed_0.3-s0" / "summary.yml").exists()
+    errors = [os.path.join(root, name) for root, _, names in os.walk(out / "tune" / "failing") for name in names
+              if name == "error.txt"]  # fmt: skip
+    assert len(errors) == 1 and "the pre-training this cell fine-tunes from" in Path(errors[0]).read_text()
 
 
 # expensive: in the parallel default suite on 2 loaded cores the SIGINT did not stop Tune before both trials ended (it

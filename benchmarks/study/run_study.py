@@ -264,8 +264,8 @@ def main(argv: list[str] | None = None) -> int:
         "--checkpoint-every",
         type=int,
         metavar="N",
-        help="each run checkpoints every N steps, so a kill loses at most N (default: the preset's eval_every, as a "
-        "sweep's trial; 0: the CLI's default, only a final checkpoint for a run under 100,000 steps)",
+        help="each run checkpoints every N steps, so a kill loses at most N (default: the preset's eval_every; 0: the "
+        "CLI's default, every 20,000 steps for a run of 100,000 or more, else only a final checkpoint)",
     )
     parser.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     args = parser.parse_args(argv)
