@@ -403,7 +403,7 @@ def shared_pretrainings(grid: Grid, cells: list[Cell]) -> tuple[list[Cell], dict
     """
     pretrainings: dict[str, Cell] = {}
     of: dict[str, str] = {}
-    online_axes = {"mixing", *grid.mixing_parameters, *ONLINE_ONLY_KEYS}
+    online_axes = {*grid.mixing_parameters, *ONLINE_ONLY_KEYS}
     for cell in cells:
         config = cell.config
         if config.get("pretrained"):
@@ -735,9 +735,12 @@ def _check_out(out: str, experiments: list[str], cells: list[Cell], pretrainings
         return
     from ray import tune
 
-    if os.path.isfile(os.path.join(out, "sweep.yml")):
-        with open(os.path.join(out, "sweep.yml")) as file:
-            mode = (yaml.safe_load(file) or {}).get("pretraining", "own")  # a sweep from before the key: own
+    sweep_file = os.path.join(out, "sweep.yml")
+    saved = {}
+    if os.path.isfile(sweep_file):
+        with open(sweep_file) as file:
+            saved = yaml.safe_load(file) or {}
+        mode = saved.get("pretraining", "own")  # a sweep from before the key: own
         wanted = "shared" if pretrainings else "own"
         if mode != wanted:
             raise ValueError(
@@ -745,12 +748,10 @@ def _check_out(out: str, experiments: list[str], cells: list[Cell], pretrainings
                 f"with the grid as it was (pretraining: {mode}), or start a new sweep in another --out."
             )
     # the first experiment is there as soon as the sweep started (with shared pre-training, the pre-trainings')
-    if not os.path.isfile(os.path.join(out, "sweep.yml")) or not tune.Tuner.can_restore(experiments[0]):
+    if not os.path.isfile(sweep_file) or not tune.Tuner.can_restore(experiments[0]):
         raise ValueError(
             f"--resume: {out} holds no sweep of this grid (no sweep.yml and {experiments[0]}); run it without --resume."
         )
-    with open(os.path.join(out, "sweep.yml")) as file:
-        saved = yaml.safe_load(file) or {}
     names = [cell["name"] for cell in saved.get("cells", [])]
     saved_pretrainings = [cell["name"] for cell in saved.get("pretraining_cells", [])]
     if names != [cell.name for cell in cells] or saved_pretrainings != [cell.name for cell in pretrainings]:
@@ -887,6 +888,10 @@ def results_rows(
         starts from)
     """
     rows = []
+    pretrained_scores: dict[str, float | None] = {}  # each shared pre-training's score, read once
+    for name in dict.fromkeys((pretraining_of or {}).values()):
+        pretrain_dir = os.path.join(out, "pretrain", name)
+        pretrained_scores[name] = final_metrics(pretrain_dir)["final_normalized_score"] if is_finished(pretrain_dir) else None
     for cell in cells:
         run_dir = os.path.join(out, "runs", cell.name)
         row: dict[str, Any] = {"name": cell.name, "task": cell.axes["task"], "env": cell.config["env"]}
@@ -898,11 +903,8 @@ def results_rows(
                 row[key] = _short(cell.axes[key])
         row.update(dict.fromkeys(RESULT_COLUMNS))
         if pretraining_of:
-            pretrain_dir = os.path.join(out, "pretrain", pretraining_of[cell.name])
-            row["pretraining"] = pretrain_dir
-            row["pretrained_normalized_score"] = (
-                final_metrics(pretrain_dir)["final_normalized_score"] if is_finished(pretrain_dir) else None
-            )
+            row["pretraining"] = os.path.join(out, "pretrain", pretraining_of[cell.name])
+            row["pretrained_normalized_score"] = pretrained_scores[pretraining_of[cell.name]]
         if is_finished(run_dir):
             row.update(final_metrics(run_dir))
             row["status"] = "finished"

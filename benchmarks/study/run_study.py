@@ -89,8 +89,7 @@ def cells(protocol: dict, tasks, backbones, methods, seeds, order: str = "seed")
     """
     if order not in ("seed", "block"):
         raise SystemExit(f"Unknown order {order!r}: use seed or block.")
-    out: list[tuple[str, str, str | dict, int]] = []
-    first_block: list[int] = []  # per cell of out, the index of the first block that has it (a PEX method is a dict)
+    out: list[tuple[tuple[str, str, str | dict, int], int]] = []  # (cell, index of the first block that has it)
     for index, block in enumerate(protocol["grid"]):
         block_methods = protocol["methods"][block["methods"]]
         for seed in seeds:
@@ -102,12 +101,11 @@ def cells(protocol: dict, tasks, backbones, methods, seeds, order: str = "seed")
                         if methods and method_entry(method)[0] not in methods:
                             continue
                         cell = (task, backbone, method, seed)
-                        if cell not in out:
-                            out.append(cell)
-                            first_block.append(index)
+                        if all(cell != seen for seen, _ in out):  # a PEX method is a dict: no set of cells
+                            out.append((cell, index))
     # a stable sort keeps the blocks' order within a seed
-    keys = [(seed,) if order == "seed" else (index, seed) for (*_, seed), index in zip(out, first_block)]
-    return [cell for _, cell in sorted(zip(keys, out), key=lambda pair: pair[0])]
+    key = (lambda pair: pair[0][3]) if order == "seed" else (lambda pair: (pair[1], pair[0][3]))
+    return [cell for cell, _ in sorted(out, key=key)]
 
 
 def base_args(protocol: dict, preset: dict, task: str, backbone: str, seed: int) -> list[str]:
