@@ -347,6 +347,36 @@ def test_arm_gaps_against_rewards_worked_by_hand(arm_gaps, tmp_path, capsys):
     assert "has no finetune/ folder" in capsys.readouterr().err
 
 
+def test_arm_gaps_pools_the_seeds_of_a_cell_run_in_two_folders(arm_gaps, tmp_path, capsys):
+    def run(folder, method, seed, rewards):
+        run_dir = tmp_path / folder / "finetune" / "door" / "calql" / method / f"s{seed}"
+        run_dir.mkdir(parents=True)
+        (run_dir / "config.yml").write_text(f"task: door\nseed: {seed}\nmixing: {method}\n")
+        (run_dir / "progress.csv").write_text("time/total_timesteps,eval/normalized_score\n10,0.5\n")
+        (run_dir / "mixing_history.csv").write_text(
+            "step,m,reward\n" + "".join(f"{i},0.3,{r}\n" for i, r in enumerate(rewards))
+        )
+        (run_dir / "summary.yml").write_text("status: finished\n")
+
+    for m in ("0.1", "0.2", "0.3", "0.4", "0.5"):
+        run("study11", f"fixed_{m}", 0, [1, 1])  # seed 0 in one session's folder
+        run("study12", f"fixed_{m}", 1, [0, 0] if m != "0.5" else [1, 0])  # seed 1 in the next
+    run("study12", "road_bonus=ucb1", 1, [0] * 5)
+    folders = [str(tmp_path / "study11"), str(tmp_path / "study12")]
+    out = tmp_path / "gaps.csv"
+    assert arm_gaps.main(["--runs", *folders, "--pool", "study11", "study12", "--out", str(out)]) == 0
+    with open(out) as file:
+        (row,) = list(csv.DictReader(file))
+    assert row["runs"] == "study11+study12"
+    assert [float(row[f"mean_{m}"]) for m in ("0.1", "0.2", "0.3", "0.4", "0.5")] == [0.5, 0.5, 0.5, 0.5, 0.75]
+    assert row["rounds_0.1"] == "4" and row["best_arm"] == "0.5" and float(row["road_rounds"]) == 5.0
+    assert arm_gaps.main(["--runs", *folders, "--out", str(out)]) == 0  # unpooled: a row per folder
+    with open(out) as file:
+        assert [(r["runs"], r["mean_0.5"]) for r in csv.DictReader(file)] == [("study11", "1.0"), ("study12", "0.5")]
+    with pytest.raises(SystemExit, match="not among --runs"):
+        arm_gaps.main(["--runs", folders[0], "--pool", "study11", "study12"])
+
+
 def test_a_tasks_own_params_replace_the_presets_for_that_task_only(run_study, tmp_path):
     protocol, preset = run_study.load_protocol(os.path.join(ROOT, "benchmarks", "study", "protocol.yml"), "cpu")
     grid = run_study.cells(protocol, ["door-cloned", "pointmaze-medium-diverse"], ["calql"], ["fixed:0.3"], [0])

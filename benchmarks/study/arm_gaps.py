@@ -4,7 +4,11 @@ rounds a run gives it? (Issue 10, "If ROAD loses": the noise of the reward per i
 
     python benchmarks/study/arm_gaps.py --runs runs/study runs/study5 --out benchmarks/study/results/arm_gaps.csv
 
-For every (``--runs`` folder, task, backbone) that has runs of the fixed ratios 0.1-0.5 (ROAD's arms), it pools
+``--pool study11 study12`` makes one cell of those folders' runs, as ``summarize.py --pool`` makes one table, for a
+cell whose seeds were run in several sessions (door-cloned: seed 0 in ``runs/study11``, seeds 1-4 in
+``runs/study12``).
+
+For every (``--runs`` folder or pool, task, backbone) that has runs of the fixed ratios 0.1-0.5 (ROAD's arms), it pools
 the rounds of each ``fixed:m`` run over its seeds (``mixing_history.csv``: one row per round, the reward ROAD
 would have seen had it pulled ``m`` all run long) and writes per cell:
 
@@ -25,18 +29,26 @@ import argparse
 import csv
 import glob
 import os
+import sys
 
 import numpy as np
 
 from sb3_road.plots import Run, is_run_dir, load_run
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from summarize import pool_names  # the --pool rule of the tables
+
 ARMS = (0.1, 0.2, 0.3, 0.4, 0.5)
 ROAD_ROWS = ("road_bonus=paper", "road_bonus=ucb1")
 
 
-def finished_runs(method_folder: str) -> list[Run]:
-    """:return: the runs of the seed folders (``sN``) under a method's folder that finished (have a ``summary.yml``)"""
-    folders = sorted(glob.glob(os.path.join(method_folder, "s*")))
+def finished_runs(cells: list[str], method: str) -> list[Run]:
+    """
+    :param cells: a cell's folders (``finetune/TASK/BACKBONE``), one per ``--runs`` folder of its pool
+    :param method: a method's folder name (``fixed_0.1``)
+    :return: the runs of the seed folders (``sN``) under the method's folders that finished (have a ``summary.yml``)
+    """
+    folders = sorted(run for cell in cells for run in glob.glob(os.path.join(cell, method, "s*")))
     return [load_run(run) for run in folders if is_run_dir(run) and os.path.isfile(os.path.join(run, "summary.yml"))]
 
 
@@ -50,11 +62,16 @@ def rounds_needed(sigma: float, gap: float) -> float:
     return 8.0 * sigma**2 / gap**2 if gap > 0 else float("inf")
 
 
-def cell_row(folder: str, backbone: str, cell: str) -> "dict | None":
-    """:return: the row of one (folder, task, backbone), or ``None`` when an arm has no finished fixed run"""
+def cell_row(label: str, backbone: str, cells: list[str]) -> "dict | None":
+    """
+    :param label: the ``runs`` column: the ``--runs`` folder's name, or its pool's names joined by ``+``
+    :param backbone: the ``backbone`` column
+    :param cells: the cell's folders (``finetune/TASK/BACKBONE``), one per folder of the pool
+    :return: the row of one (folder or pool, task, backbone), or ``None`` when an arm has no finished fixed run
+    """
     rewards, tasks = {}, set()
     for m in ARMS:
-        runs = finished_runs(os.path.join(cell, f"fixed_{m}"))
+        runs = finished_runs(cells, f"fixed_{m}")
         if not runs:
             return None
         rewards[m] = np.concatenate([round_rewards(run) for run in runs])
@@ -64,9 +81,9 @@ def cell_row(folder: str, backbone: str, cell: str) -> "dict | None":
     squares = sum(float(((values - means[m]) ** 2).sum()) for m, values in rewards.items())
     sigma = float(np.sqrt(squares / sum(len(values) - 1 for values in rewards.values())))
     ordered = sorted(means.values(), reverse=True)
-    road = [len(round_rewards(run)) for row in ROAD_ROWS for run in finished_runs(os.path.join(cell, row))]
+    road = [len(round_rewards(run)) for row in ROAD_ROWS for run in finished_runs(cells, row)]
     road_rounds = float(np.mean(road)) if road else float("nan")
-    row = {"runs": os.path.basename(os.path.normpath(folder)), "task": "/".join(sorted(tasks)), "backbone": backbone}
+    row = {"runs": label, "task": "/".join(sorted(tasks)), "backbone": backbone}
     for m in ARMS:
         row[f"mean_{m}"] = round(means[m], 4)
         row[f"rounds_{m}"] = len(rewards[m])
@@ -86,21 +103,36 @@ def cell_row(folder: str, backbone: str, cell: str) -> "dict | None":
 def main(argv: "list[str] | None" = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--runs", nargs="+", required=True, help="run_study.py --out folders")
+    parser.add_argument(
+        "--pool",
+        nargs="+",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="--runs folder names whose runs make one cell per task and backbone (repeatable), as in summarize.py",
+    )
     parser.add_argument("--out", default=None, help="CSV file to write (default: print only)")
     args = parser.parse_args(argv)
-    rows = []
     for folder in args.runs:
         if not os.path.isdir(os.path.join(folder, "finetune")):
             parser.error(f"{folder} has no finetune/ folder: pass run_study.py --out folders (e.g. runs/study).")
+    names = [os.path.basename(os.path.normpath(folder)) for folder in args.runs]
+    group = pool_names(args.pool, names)
+    cells: dict[tuple[str, str, str], list[str]] = {}  # (label, task folder, backbone) -> the cell's folders
+    for name, folder in zip(names, args.runs):
         for cell in sorted(glob.glob(os.path.join(folder, "finetune", "*", "*"))):
-            row = cell_row(folder, os.path.basename(cell), cell)
-            if row is not None:
-                rows.append(row)
+            task, backbone = cell.split(os.sep)[-2:]
+            cells.setdefault((group[name], task, backbone), []).append(cell)
+    rows = []
+    for (label, _, backbone), folders in cells.items():  # in --runs order
+        row = cell_row(label, backbone, folders)
+        if row is not None:
+            rows.append(row)
     if not rows:
         parser.error("No cell with finished runs of fixed:0.1 ... fixed:0.5 in the given folders.")
     for row in rows:
         print(
-            f"{row['runs']:8s} {row['task']:26s} {row['backbone']:6s} means "
+            f"{row['runs']:15s} {row['task']:26s} {row['backbone']:6s} means "
             + " ".join(f"{row[f'mean_{m}']:.3f}" for m in ARMS)
             + f"  sigma {row['sigma']:.3f}  gap {row['gap_best_next']:.3f}/{row['gap_best_worst']:.3f}"
             + f"  needed {row['rounds_needed_best_next']:.0f}/{row['rounds_needed_best_worst']:.0f}"
