@@ -696,6 +696,10 @@ def _fit(
     """
     Run ``specs`` as the Tune experiment ``storage/name``, or go on with it (``resume`` and it is there).
 
+    Tune does not run a trial again that it saw terminate. So when a resumed experiment leaves trials that Tune
+    counts as done but whose run folders are not complete (deleted by hand since), the experiment starts afresh:
+    there every trial whose run folder is complete reports it and trains nothing, the others run.
+
     :return: Tune's ``ResultGrid``
     """
     from ray import tune
@@ -705,21 +709,31 @@ def _fit(
     if resume and tune.Tuner.can_restore(experiment):  # the pending, running and errored trials run, the terminated not
         print(f"resuming {experiment}: {finished} of {len(specs)} {what} finished", file=stream, flush=True)
         tuner = tune.Tuner.restore(experiment, trainable, resume_unfinished=True, resume_errored=True)
-    else:
-        print(f"{len(specs)} {what} -> {out}", file=stream, flush=True)
-        tuner = tune.Tuner(
-            trainable,
-            param_space={"cell": tune.grid_search(specs)},
-            tune_config=tune.TuneConfig(trial_name_creator=_trial_name, trial_dirname_creator=_trial_name, reuse_actors=True),
-            run_config=tune.RunConfig(
-                name=name,
-                storage_path=storage,
-                failure_config=tune.FailureConfig(max_failures=max_failures),
-                checkpoint_config=tune.CheckpointConfig(num_to_keep=1),
-                callbacks=[_progress_callback(len(specs))],
-                verbose=0,
-            ),
-        )
+        results = tuner.fit()
+        done = {
+            result.config["cell"]["name"] for result in results if result.error is None and (result.metrics or {}).get("done")
+        }
+        gone = [spec["name"] for spec in specs if spec["name"] in done and not is_finished(spec["run_dir"])]
+        if not gone:
+            return results
+        print(f"{len(gone)} {what} had finished, but their run folders are no longer complete ({', '.join(gone)}): "
+              f"they run again from the start, in a new {experiment}", file=stream, flush=True)  # fmt: skip
+        shutil.rmtree(experiment)
+        return _fit(trainable, specs, storage, name, what, False, max_failures, out, stream)
+    print(f"{len(specs)} {what} -> {out}", file=stream, flush=True)
+    tuner = tune.Tuner(
+        trainable,
+        param_space={"cell": tune.grid_search(specs)},
+        tune_config=tune.TuneConfig(trial_name_creator=_trial_name, trial_dirname_creator=_trial_name, reuse_actors=True),
+        run_config=tune.RunConfig(
+            name=name,
+            storage_path=storage,
+            failure_config=tune.FailureConfig(max_failures=max_failures),
+            checkpoint_config=tune.CheckpointConfig(num_to_keep=1),
+            callbacks=[_progress_callback(len(specs))],
+            verbose=0,
+        ),
+    )
     return tuner.fit()
 
 

@@ -331,6 +331,18 @@ def test_a_shared_pretraining_runs_once_and_every_method_fine_tunes_from_it(ray_
     resumed = run_sweep(path, out=str(out), figures=False, resume=True)
     assert not resumed.unfinished and sorted(os.listdir(out / "runs")) == sorted(names)
     assert os.stat(pretraining / "summary.yml").st_mtime_ns == stamp
+    # a finished pre-training's folder deleted by hand (Tune does not run a trial again that it saw terminate):
+    # --resume pre-trains it again, and the cells fine-tune from the new model; a finished cell whose folder is
+    # still there is not run again
+    shutil.rmtree(pretraining)
+    shutil.rmtree(out / "runs" / names[0])
+    kept = os.stat(out / "runs" / names[1] / "summary.yml").st_mtime_ns
+    stream = io.StringIO()
+    again = run_sweep(path, out=str(out), figures=False, resume=True, stream=stream)
+    assert not again.unfinished and (pretraining / "summary.yml").is_file()
+    assert "1 pre-training trials had finished, but their run folders are no longer complete" in stream.getvalue()
+    assert os.stat(out / "runs" / names[1] / "summary.yml").st_mtime_ns == kept
+    assert _eval_steps(out / "runs" / names[0]) == [0, 50, 100]
 
 
 @pytest.mark.xdist_group("ray")
