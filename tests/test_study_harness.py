@@ -347,7 +347,7 @@ def test_arm_gaps_against_rewards_worked_by_hand(arm_gaps, tmp_path, capsys):
     assert "has no finetune/ folder" in capsys.readouterr().err
 
 
-def test_arm_gaps_pools_the_seeds_of_a_cell_run_in_two_folders(arm_gaps, tmp_path, capsys):
+def test_arm_gaps_pools_the_seeds_of_a_cell_run_in_two_folders(arm_gaps, tmp_path):
     def run(folder, method, seed, rewards):
         run_dir = tmp_path / folder / "finetune" / "door" / "calql" / method / f"s{seed}"
         run_dir.mkdir(parents=True)
