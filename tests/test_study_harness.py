@@ -35,7 +35,7 @@ def _touch(folder, *names):
             file.write("x\n")
 
 
-def test_a_killed_run_is_resumed_and_a_new_one_started(run_study, tmp_path):
+def test_a_killed_run_is_resumed_and_a_new_one_started(run_study, tmp_path, capsys):
     protocol, preset = run_study.load_protocol(os.path.join(ROOT, "benchmarks", "study", "protocol.yml"), "cpu")
     grid = run_study.cells(protocol, ["pointmaze-medium-diverse"], ["calql"], ["road:bonus=paper", "fixed:0.3"], [0])
     jobs = run_study.make_jobs(protocol, preset, grid, str(tmp_path), "all")
@@ -55,6 +55,19 @@ def test_a_killed_run_is_resumed_and_a_new_one_started(run_study, tmp_path):
     # finished: skipped by the runner (the run files and the summary, no marker)
     _touch(fixed.out, "config.yml", "progress.csv", "model.zip", "summary.yml")
     assert run_study.finished(fixed.out)
+    # --dry-run prints what the runner would do with each: start the pre-training, resume ROAD, skip fixed:0.3
+    filters = ["--tasks", "pointmaze-medium-diverse", "--backbones", "calql", "--methods", "road:bonus=paper", "fixed:0.3"]
+    assert run_study.main(["--dry-run", "--out", str(tmp_path), *filters, "--seeds", "0"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 3
+    started = shlex.split(lines[0])[2:]  # the job's own arguments (with the preset's --checkpoint-every), into its folder
+    assert started[: len(pretrain.args)] == pretrain.args and started[-2:] == ["--out", pretrain.out]
+    assert sorted(lines[1:]) == sorted(
+        [
+            shlex.join(["sb3-road", "train", "--resume", road.out, "--checkpoint-every", str(preset["eval_every"])]),
+            f"# finished, skipped: {fixed.name} ({fixed.out})",
+        ]
+    )
 
 
 def test_every_run_checkpoints_at_each_evaluation_unless_told_otherwise(run_study, tmp_path, capsys):

@@ -12,7 +12,7 @@ the protocol over all seeds before the next (the main block's five seeds before 
     python benchmarks/study/run_study.py --out runs/study --phase pretrain            # scores after pre-training only
     python benchmarks/study/run_study.py --out runs/study --tasks door-cloned --methods road fixed:0.3 --seeds 0 1
     python benchmarks/study/run_study.py --out runs/study --tasks door-cloned --order block   # main block first
-    python benchmarks/study/run_study.py --dry-run                                    # print the commands
+    python benchmarks/study/run_study.py --out runs/study --dry-run                   # what it would run
 
 Each process runs with one torch thread (the fastest on shared cores, measured in issue 6); ``--workers`` processes
 run at once. Logs go to ``OUT/logs/``; failures are listed in ``OUT/failed.txt`` and do not stop the grid.
@@ -42,6 +42,7 @@ class Job:
     out: str
     args: list[str]
     depends_on: "Job | None" = None
+    checkpoint_every: int = 0  # its --checkpoint-every (0: none given), which a resumed run is given again
     state: str = "waiting"  # waiting, running, done, failed, skipped
     dependents: list["Job"] = field(default_factory=list)
 
@@ -152,7 +153,7 @@ def make_jobs(
                 "fixed:0.5",
                 *checkpoint,
             ]
-            pretrain[key] = Job(f"pretrain {task} {backbone} s{seed}", folder, args)
+            pretrain[key] = Job(f"pretrain {task} {backbone} s{seed}", folder, args, checkpoint_every=checkpoint_every)
             jobs.append(pretrain[key])
     if phase == "pretrain":
         return jobs
@@ -174,7 +175,8 @@ def make_jobs(
             args += ["-p", f"label={label}"]
         if preset.get("online_steps") is not None:
             args += ["--online-steps", str(preset["online_steps"])]
-        job = Job(f"finetune {task} {backbone} {label} s{seed}", folder, args, depends_on=parent)
+        name = f"finetune {task} {backbone} {label} s{seed}"
+        job = Job(name, folder, args, depends_on=parent, checkpoint_every=checkpoint_every)
         parent.dependents.append(job)
         jobs.append(job)
     return jobs
@@ -187,9 +189,7 @@ def train_args(job: Job) -> list[str]:
         a resumed run may change, so that a run begun without checkpoints gets them), else the job's own arguments
     """
     if is_unfinished_run(job.out):
-        if "--checkpoint-every" in job.args:
-            return ["--resume", job.out, "--checkpoint-every", job.args[job.args.index("--checkpoint-every") + 1]]
-        return ["--resume", job.out]
+        return ["--resume", job.out, *(["--checkpoint-every", str(job.checkpoint_every)] if job.checkpoint_every else [])]
     return [*job.args, "--out", job.out]
 
 
@@ -265,7 +265,11 @@ def main(argv: list[str] | None = None) -> int:
         help="each run checkpoints every N steps, so a kill loses at most N (default: the preset's eval_every; 0: the "
         "CLI's default, every 20,000 steps for a run of 100,000 or more, else only a final checkpoint)",
     )
-    parser.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
+    parser.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="print the commands that would run (--resume for a killed run; a finished run as a comment), run nothing",
+    )
     args = parser.parse_args(argv)
     if args.workers < 1:
         parser.error(f"--workers {args.workers}: at least one run must run at a time; pass --workers 1 or more.")
@@ -281,8 +285,11 @@ def main(argv: list[str] | None = None) -> int:
     every = preset["eval_every"] if args.checkpoint_every is None else args.checkpoint_every
     jobs = make_jobs(protocol, preset, grid, args.out, args.phase, every)
     if args.dry_run:
-        for job in jobs:
-            print(shlex.join(["sb3-road", "train", *job.args, "--out", job.out]))  # quoted: a line runs as printed
+        for job in jobs:  # what `run` would do with each: skip it, resume it, or start it
+            if finished(job.out):
+                print(f"# finished, skipped: {job.name} ({job.out})")
+            else:
+                print(shlex.join(["sb3-road", "train", *train_args(job)]))  # quoted: a line runs as printed
         return 0
     return 1 if run(jobs, args.workers, args.out) else 0
 
