@@ -13,6 +13,7 @@ Each figure also writes a CSV of the numbers behind it, next to the image (``FIG
 matplotlib (and rliable, for ``aggregate``) are imported only here, inside the functions.
 """
 
+import contextlib
 import csv
 import glob
 import math
@@ -20,6 +21,7 @@ import os
 import re
 import warnings
 from dataclasses import dataclass, field
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -593,7 +595,7 @@ def aggregate_statistics(runs: list[Run], reps: int = 2000, seed: int = 0) -> tu
     def iqm_and_mean(scores: np.ndarray) -> np.ndarray:
         return np.array([metrics.aggregate_iqm(scores), metrics.aggregate_mean(scores)])
 
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), _global_numpy_seed(seed):
         # rliable 1.2 hands arch a RandomState, which arch 7 accepts with a FutureWarning
         warnings.simplefilter("ignore", FutureWarning)
         point, interval = rly.get_interval_estimates(
@@ -620,7 +622,7 @@ def aggregate_statistics(runs: list[Run], reps: int = 2000, seed: int = 0) -> tu
     wanted = (lambda x, y: x in adaptive and y not in adaptive) if 0 < len(adaptive) < len(matrices) else (lambda x, y: x != y)
     pairs = {f"{x},{y}": (matrices[x], matrices[y]) for x in sorted(matrices) for y in sorted(matrices) if wanted(x, y)}
     if pairs:
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), _global_numpy_seed(seed):
             warnings.simplefilter("ignore", FutureWarning)
             pair_point, pair_interval = rly.get_interval_estimates(
                 pairs, metrics.probability_of_improvement, reps=reps, random_state=np.random.RandomState(seed)
@@ -631,6 +633,23 @@ def aggregate_statistics(runs: list[Run], reps: int = 2000, seed: int = 0) -> tu
                 [x, y, float(np.squeeze(pair_point[key])), *(float(v) for v in np.ravel(pair_interval[key])[:2])]
             )
     return rows, improvement_rows
+
+
+@contextlib.contextmanager
+def _global_numpy_seed(seed: int) -> Iterator[None]:
+    """
+    Seed NumPy's global generator for the block, and give back the caller's state after it. rliable 1.2's
+    stratified bootstraps draw their resampling indices with ``np.random.choice`` and leave the ``random_state``
+    they are handed to arch, which draws nothing with it: without this, the intervals change from call to call.
+
+    :param seed: seed of the global generator inside the block
+    """
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(state)
 
 
 def _is_adaptive(method: str) -> bool:

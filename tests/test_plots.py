@@ -159,6 +159,28 @@ def test_aggregate(tmp_path):
     assert probability == {("road", "fixed:0.5"): pytest.approx(1.0)}
 
 
+def test_the_aggregate_intervals_follow_the_seed(tmp_path):
+    # rliable resamples with NumPy's global generator: the seed must decide the intervals, and the caller's global
+    # state must come back untouched
+    import_or_fail_in_ci("rliable")
+    rng = np.random.default_rng(1)
+    for task in ("A-v0", "B-v0"):
+        for seed in range(5):
+            for mixing in ("road", "fixed:0.5"):
+                write_run(tmp_path, f"{task}_{mixing}_{seed}", env=task, mixing=mixing, seed=seed, evals=[(10, rng.random())])
+    runs = plots.find_runs([str(tmp_path)])
+    np.random.seed(123)
+    expected_next = np.random.random()
+    np.random.seed(123)
+    first = plots.aggregate_statistics(runs, reps=200, seed=0)
+    assert np.random.random() == expected_next
+    np.random.seed(456)  # another global state before the call changes nothing
+    assert plots.aggregate_statistics(runs, reps=200, seed=0) == first
+    other = plots.aggregate_statistics(runs, reps=200, seed=1)
+    assert [row[2] for row in other[0]] == [row[2] for row in first[0]]  # the point estimates do not depend on it
+    assert [row[3:5] for row in other[0]] != [row[3:5] for row in first[0]]
+
+
 def test_aggregate_pairs_without_bandits(tmp_path):
     import_or_fail_in_ci("rliable")
     for seed in range(3):
