@@ -14,7 +14,10 @@ A grid file (YAML) names a base configuration and the axes of the grid::
       mixing: [fixed:0.5, buffer, road, "road:bonus=paper"]
       algo: [calql, cql]
       seed: [0, 1, 2, 3]
-      c: [0.5, 1.0]                   # any other configuration key is an axis too (like -p c=...)
+      cql_min_q_weight: [1, 5]        # any other configuration key is an axis too (like -p cql_min_q_weight=...)
+
+A parameter of the mixing strategy (``c: [0.5, 1]``, ``window``, ...) is an axis too, appended to every cell's spec
+(``road:c=0.5``), so every spec of that grid must take it.
 
 Each cell (one value on every axis) is one configuration, resolved by :func:`sb3_road.config.resolve_config`
 exactly as ``sb3-road train`` resolves its options, and each trial runs :func:`sb3_road.training.train_run` and
@@ -369,7 +372,15 @@ def check_cells(grid: Grid) -> list[Cell]:
         try:
             mixing_from_spec(config["mixing"], seed=config["seed"])
         except ValueError as error:
-            raise ValueError(f"{grid.path}: cell {cell.name}: {error}") from error
+            hint = ""
+            if grid.mixing_parameters:
+                names = ", ".join(repr(axis) for axis in grid.mixing_parameters)
+                axes = f"axes {names} are" if len(grid.mixing_parameters) > 1 else f"axis {names} is"
+                hint = (
+                    f" The {axes} appended to every mixing spec of the grid: run the specs that do not take it in a "
+                    "grid file of their own, or write the value into the spec (road:c=0.5)."
+                )
+            raise ValueError(f"{grid.path}: cell {cell.name}: {error}{hint}") from error
         key = (config["env"], json.dumps(config["env_kwargs"], sort_keys=True), str(config["dataset"]))
         if key in checked:
             continue

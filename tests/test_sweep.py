@@ -4,6 +4,7 @@ import csv
 import io
 import json
 import os
+import re
 import shutil
 import signal
 import tempfile
@@ -172,6 +173,29 @@ def test_bad_shared_pretraining_fails_before_any_trial(grid_dir, capsys, case):
     assert not out.exists()
 
 
+def _documented_grids() -> list[dict]:
+    """:return: the grid files that docs/cli.md shows (its YAML blocks with ``axes``)"""
+    with open(os.path.join(REPO, "docs", "cli.md")) as file:
+        blocks = re.findall(r"```yaml\n(.*?)```", file.read(), flags=re.S)
+    return [grid for grid in map(yaml.safe_load, blocks) if isinstance(grid, dict) and "axes" in grid]
+
+
+def test_the_documented_grids_resolve(grid_dir):
+    # the guide's grids with this folder's base config and tasks: every cell must build its mixing spec and config
+    grids = _documented_grids()
+    assert len(grids) == 2
+    for index, grid in enumerate(grids):
+        axes = dict(grid["axes"])
+        if "task" in axes:
+            axes["task"] = two_tasks(grid_dir.dir)
+        keys = {key: grid[key] for key in ("params", "pretraining") if key in grid}
+        cells = check_cells(load_grid(grid_dir(axes, name=f"documented{index}.yml", **keys)))
+        n_cells = 1
+        for values in axes.values():
+            n_cells *= len(values)
+        assert len(cells) == n_cells and len({cell.name for cell in cells}) == n_cells
+
+
 def test_ray_is_imported_only_to_run_a_sweep(grid_dir):
     import subprocess
     import sys
@@ -201,7 +225,11 @@ def _bad_grids(tmp_path):
     good_task = {"env": POINT_ENV_ID, "dataset": str(tmp_path / "point-a.npz")}
     return {
         "unknown axis": ({"task": [good_task], "mixng": ["road"]}, "unknown axis 'mixng' (did you mean 'mixing'?)"),
-        "axis the spec lacks": ({"task": [good_task], "mixing": ["fixed:0.5"], "c": [1]}, "Bad mixing spec 'fixed:0.5:c=1'"),
+        "axis the spec lacks": (
+            {"task": [good_task], "mixing": ["road", "fixed:0.5"], "c": [1]},
+            "Bad mixing spec 'fixed:0.5:c=1': Unknown argument of 'fixed' 'c'. Known: m The axis 'c' is appended to every "
+            "mixing spec of the grid: run the specs that do not take it in a grid file of their own",
+        ),
         "unknown value": ({"task": [good_task], "algo": ["calqll"]}, "Unknown algorithm 'calqll'"),
         "bad mixing spec": ({"task": [good_task], "mixing": ["fixed:2.0"]}, "Bad mixing spec 'fixed:2.0'"),
         "unknown env": ({"task": [{"env": "sb3_road/Nowhere-v0"}]}, "Unknown environment 'sb3_road/Nowhere-v0'"),
