@@ -20,7 +20,7 @@ def venv_python() -> Path:
 
 
 def ensure_d3rlpy_venv() -> Path:
-    """Create ``benchmarks/.venv-d3rlpy`` once: torch first (the CPU wheel this project uses), then d3rlpy."""
+    """Create ``benchmarks/.venv-d3rlpy`` once: torch first (this project's version, so that d3rlpy keeps it), then d3rlpy."""
     marker = VENV / f".d3rlpy-{D3RLPY_VERSION}-ready"
     if marker.exists():
         return venv_python()
