@@ -2,11 +2,13 @@
 
 import csv
 import importlib.util
+import math
 import os
 import shlex
 import sys
 import tarfile
 
+import numpy as np
 import pytest
 import yaml
 
@@ -272,6 +274,33 @@ def test_a_half_run_seed_neither_picks_the_best_fixed_ratio_nor_judges_rows_that
     )
     # it shares seed 1 only with fixed:0.2, seeds 1-2 with fixed:0.1
     assert lines["| road:bonus=paper"].endswith("| n/a (< 2 shared seeds) | within noise (on seeds 1, 2) |")
+
+
+def test_exact_ties_go_to_the_other_metric_and_a_nan_never_wins(summarize):
+    # 0.7+0.8+0.4+0.05+0.85 and 0.65+0.8+0.4+0.1+0.85 are both 2.8, but their float means differ in the last digit
+    finals = {"fixed:0.0": [0.7, 0.8, 0.4, 0.05, 0.85], "fixed:0.1": [0.65, 0.8, 0.4, 0.1, 0.85], "fixed:0.2": [0.5] * 5}
+    areas = {"fixed:0.0": [0.9] * 5, "fixed:0.1": [0.1] * 5, "fixed:0.2": [math.nan] * 5}
+    assert np.mean(finals["fixed:0.0"]) != np.mean(finals["fixed:0.1"])
+    rows = [
+        {"task": "door", "backbone": "calql", "runs": "study12", "method": method, "seed": seed,
+         "pretrain_score": 0.0, "min_first_10pct": 0.0, "final_score": finals[method][seed], "auc": areas[method][seed]}
+        for method in finals
+        for seed in range(5)
+    ]  # fmt: skip
+    lines = {line.split(" | ")[0]: line for line in summarize.tables(rows).splitlines() if line.startswith("| ")}
+    assert lines["| fixed:0.0"].endswith("| **best fixed** | **best fixed** |")  # the tie goes to its AUC of 0.9
+    assert lines["| fixed:0.2"].endswith("|  |  |")  # its NaN areas do not make it the best by AUC
+
+
+def test_a_run_with_a_running_marker_is_not_summarized(summarize, tmp_path):
+    # a finished run being resumed to more online steps keeps its old summary.yml while RUNNING is back
+    _run_folder(tmp_path / "study" / "pretrain" / "door" / "calql" / "s0", 0, [(0, 0.0)], online_steps=0)
+    done = tmp_path / "study" / "finetune" / "door" / "calql" / "road" / "s0"
+    going = tmp_path / "study" / "finetune" / "door" / "calql" / "fixed_0.5" / "s0"
+    _run_folder(done, 0, [(0, 0.0), (10, 0.5)])
+    _run_folder(going, 0, [(0, 0.0), (10, 0.5)])
+    (going / "RUNNING").write_text("pid 1\n")
+    assert summarize.finished_runs(str(tmp_path / "study"), "finetune") == [str(done)]
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,8 @@ the folders back.
 Writes into ``--out``:
 
 - ``runs.csv``: task, backbone, ``--runs`` folder, method, seed, the score after pre-training (the pre-training
-  run's own evaluation), the lowest score in the first 10% of the online phase, the final score, the area under the
+  run's own evaluation), the lowest score in the first 10% of the online phase (the evaluations after step 0 up to
+  10% of ``online_steps``: at the ``cpu`` preset the one at step 1,000), the final score, the area under the
   curve (the mean of the normalized score over the online phase, trapezoids between evaluations), the mixing
   strategy's rounds, the mean of their rewards and the share of rounds rewarded 0, PEX's share of steps taken by the
   new policy and Balanced Replay's offline share of the batches (each the mean of its logged values), online steps,
@@ -20,10 +21,12 @@ Writes into ``--out``:
 - ``pretrain.csv``: the score after pre-training of every pre-training run, and its ``--runs`` folder;
 - ``tables.md``: per task, backbone and ``--runs`` folder (or ``--pool`` of folders), mean ± standard error over seeds
   for every method, and two columns of marks, one by the final score and one by the area under the curve: the best
-  fixed ratio by that metric (over the seeds that every fixed ratio ran; ties broken by the other metric), and
+  fixed ratio by that metric (the best of the fixed rows in that table, over the seeds that every one of them ran,
+  or over all their seeds where they share none; ties broken by the other metric), and
   whether each ROAD row is above it, within noise of it, or below it by that metric, judged on the seeds the two rows
   share (named where those are not all the seeds of both; within noise: the difference of the means is at most
-  twice its standard error; not judged on one seed); rows with a prefix (``pex+road``) are set against the best
+  twice its standard error, ``sqrt(se1**2 + se2**2)``, unpaired although the seeds share their pre-training; not
+  judged on one seed); rows with a prefix (``pex+road``) are set against the best
   fixed ratio with the same prefix (``pex+fixed:...``);
   ``--pool study11 study12`` makes one table per task and backbone of those folders' runs, for a cell whose seeds
   were run in several sessions (seed 0 in one, seed 1 in the next): refused where a seed of a cell has fine-tuning
@@ -169,7 +172,14 @@ def tables(rows: list[dict], group: "dict[str, str] | None" = None) -> str:
     """
     group = group or {}
     rows = [{**r, "group": group.get(r["runs"], r["runs"])} for r in rows]
-    lines = []
+    lines = [
+        "Written by `summarize.py`. Mean ± standard error over seeds. *lowest in first 10%*: the lowest evaluation after",
+        "step 0 up to a tenth of the online steps. *AUC*: the mean normalized score over the online phase (trapezoids).",
+        "*best fixed*: the best of the fixed rows of that table, on the seeds they all ran (ties: the other metric).",
+        "A bandit row is *above* or *below* it when the means differ by more than twice `sqrt(se1^2 + se2^2)` on the",
+        "seeds the two rows share (named when not all of both), else *within noise*.",
+        "",
+    ]
     for task, backbone, runs in sorted({(r["task"], r["backbone"], r["group"]) for r in rows}):
         cell = [r for r in rows if (r["task"], r["backbone"], r["group"]) == (task, backbone, runs)]
         for seed in sorted({r["seed"] for r in cell}):
@@ -222,7 +232,7 @@ def _marks(cell: list[dict], methods: list[str], seeds: dict[str, set], key: str
         if not fixed:
             continue
         shared = set.intersection(*(seeds[m] for m in fixed)) or set.union(*(seeds[m] for m in fixed))
-        rank = {m: (_on(cell, m, shared, key)[0], _on(cell, m, shared, tie)[0]) for m in fixed}
+        rank = {m: (_rankable(_on(cell, m, shared, key)[0]), _rankable(_on(cell, m, shared, tie)[0])) for m in fixed}
         best = max(fixed, key=rank.__getitem__)
         marks[best] = "**best fixed**" if not family else f"**best {family}fixed**"
         for method in methods:
@@ -236,6 +246,14 @@ def _marks(cell: list[dict], methods: list[str], seeds: dict[str, set], key: str
                 if seeds[method] != seeds[best]:
                     marks[method] += f" (on seeds {', '.join(str(seed) for seed in sorted(shared))})"
     return marks
+
+
+def _rankable(mean: float) -> float:
+    """
+    :return: ``mean`` rounded to 9 decimals, so that equal sums of success rates tie exactly (and the tie metric
+        decides) however the floating-point sum rounded them; ``-inf`` for NaN, which ``max`` would otherwise keep
+    """
+    return -math.inf if math.isnan(mean) else round(mean, 9)
 
 
 def _on(cell: list[dict], method: str, chosen: set, key: str) -> tuple[float, float]:
@@ -279,10 +297,16 @@ def write_csv(path: str, rows: list[dict]) -> None:
 
 
 def finished_runs(root: str, phase: str) -> list[str]:
+    """
+    :return: the run folders of ``root/phase`` that have finished: a ``summary.yml`` and a ``progress.csv``, and no
+        ``RUNNING`` marker (a finished run being resumed to more steps, or killed while it ended, has all three: its
+        last evaluation is not its final score)
+    """
     return sorted(
         os.path.dirname(p)
         for p in glob.glob(os.path.join(root, phase, "**", "summary.yml"), recursive=True)
         if os.path.isfile(os.path.join(os.path.dirname(p), "progress.csv"))
+        and not os.path.exists(os.path.join(os.path.dirname(p), "RUNNING"))
     )
 
 
