@@ -374,26 +374,36 @@ def check_resume_dir(path: str) -> None:
         )
 
 
+def running_pid(out: str) -> int | None:
+    """
+    :param out: a run folder
+    :return: the pid of the process of this host that the ``RUNNING`` marker of ``out`` names, when it is alive and
+        not this process; else None (no marker, another host's, or a process that a kill ended)
+    """
+    path = os.path.join(out, RUNNING)
+    if not os.path.isfile(path):
+        return None
+    with open(path) as file:
+        fields = dict(line.split(" ", 1) for line in file.read().splitlines() if " " in line)
+    pid, host = fields.get("pid", "").strip(), fields.get("host", "").strip()
+    if host != socket.gethostname() or not pid.isdigit() or int(pid) == os.getpid():
+        return None
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return None
+    except PermissionError:  # pragma: no cover - alive, another user's
+        pass
+    return int(pid)
+
+
 def _check_not_running(out: str) -> None:
     """
     :raises ValueError: when the ``RUNNING`` marker of ``out`` names a process of this host that is still alive
     """
-    path = os.path.join(out, RUNNING)
-    if not os.path.isfile(path):
-        return
-    with open(path) as file:
-        fields = dict(line.split(" ", 1) for line in file.read().splitlines() if " " in line)
-    pid, host = fields.get("pid", ""), fields.get("host", "")
-    if host.strip() == socket.gethostname() and pid.strip().isdigit() and int(pid) != os.getpid():
-        try:
-            os.kill(int(pid), 0)
-        except ProcessLookupError:
-            return
-        except PermissionError:  # pragma: no cover - alive, another user's
-            pass
-        raise ValueError(
-            f"--resume {out}: the run is still running (pid {int(pid)} on this host); stop it first, or wait for it."
-        )
+    pid = running_pid(out)
+    if pid is not None:
+        raise ValueError(f"--resume {out}: the run is still running (pid {pid} on this host); stop it first, or wait for it.")
 
 
 def _remove_dead_staging(out: str) -> None:

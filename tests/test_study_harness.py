@@ -5,6 +5,8 @@ import importlib.util
 import math
 import os
 import shlex
+import socket
+import subprocess
 import sys
 import tarfile
 
@@ -70,6 +72,17 @@ def test_a_killed_run_is_resumed_and_a_new_one_started(run_study, tmp_path, caps
             f"# finished, skipped: {fixed.name} ({fixed.out})",
         ]
     )
+    # ROAD's run is alive (its marker names a live process of this host): --dry-run says it is left alone
+    sleeper = subprocess.Popen(["sleep", "30"])
+    try:
+        with open(os.path.join(road.out, "RUNNING"), "w") as file:
+            file.write(f"pid {sleeper.pid}\nhost {socket.gethostname()}\nstarted now\n")
+        assert run_study.main(["--dry-run", "--out", str(tmp_path), *filters, "--seeds", "0"]) == 0
+        lines = capsys.readouterr().out.splitlines()
+        assert f"# running now (pid {sleeper.pid}), not started again: {road.name} ({road.out})" in lines
+    finally:
+        sleeper.kill()
+        sleeper.wait()
 
 
 def test_every_run_checkpoints_at_each_evaluation_unless_told_otherwise(run_study, tmp_path, capsys):

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import yaml
 
-from sb3_road.training import is_unfinished_run
+from sb3_road.training import is_unfinished_run, running_pid
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))
@@ -288,6 +288,8 @@ def main(argv: list[str] | None = None) -> int:
         for job in jobs:  # what `run` would do with each: skip it, resume it, or start it
             if finished(job.out):
                 print(f"# finished, skipped: {job.name} ({job.out})")
+            elif running_pid(job.out) is not None:  # `sb3-road train --resume` would refuse it
+                print(f"# running now (pid {running_pid(job.out)}), not started again: {job.name} ({job.out})")
             else:
                 print(shlex.join(["sb3-road", "train", *train_args(job)]))  # quoted: a line runs as printed
         return 0
