@@ -63,6 +63,7 @@ def _listed_pages(index_text: str) -> set[str]:
 INCLUDED_ELSEWHERE = {
     "../benchmarks/README.md": "results.md#benchmarks",
     "../benchmarks/study/README.md": "results.md#the-study",
+    "../benchmarks/study/JOURNAL.md": "results.md#the-study-s-journal",
     "../CHANGELOG.md": "changelog.md",
 }
 OUTSIDE_LINK = re.compile(r"\[([^\]]*)\]\((\.\./[^)\s#]+)\)")
