@@ -288,8 +288,8 @@ def main(argv: list[str] | None = None) -> int:
         for job in jobs:  # what `run` would do with each: skip it, resume it, or start it
             if finished(job.out):
                 print(f"# finished, skipped: {job.name} ({job.out})")
-            elif running_pid(job.out) is not None:  # `sb3-road train --resume` would refuse it
-                print(f"# running now (pid {running_pid(job.out)}), not started again: {job.name} ({job.out})")
+            elif (pid := running_pid(job.out)) is not None:  # `sb3-road train --resume` would refuse it
+                print(f"# running now (pid {pid}), not started again: {job.name} ({job.out})")
             else:
                 print(shlex.join(["sb3-road", "train", *train_args(job)]))  # quoted: a line runs as printed
         return 0
