@@ -32,6 +32,8 @@ STEP_KEY = "time/total_timesteps"
 SCORE_KEY = "eval/normalized_score"
 #: The marker of a run that has not finished (:data:`sb3_road.training.RUNNING`, not imported: it loads torch).
 RUNNING = "RUNNING"
+#: The method of a run without an online phase (``online_steps: 0``): its score is the one after pre-training.
+PRETRAINING = "pre-training"
 
 
 @dataclass
@@ -79,8 +81,23 @@ class Run:
         return self.config.get("seed")
 
     def method(self, with_algo: bool = False) -> str:
-        mixing = str(self.config.get("label") or self.config.get("mixing", "?"))
+        """
+        :param with_algo: prefix the algorithm (``calql/road``)
+        :return: the run's label, else its mixing spec; a run without an online phase (``online_steps: 0``, a
+            pre-training as ``run_study.py`` and ``sb3-road sweep`` save them) is ``PRETRAINING``: its spec never acted
+        """
+        if self.config.get("label"):
+            mixing = str(self.config["label"])
+        elif self.config.get("online_steps") == 0:
+            mixing = PRETRAINING
+        else:
+            mixing = str(self.config.get("mixing", "?"))
         return f"{self.config.get('algo', '?')}/{mixing}" if with_algo else mixing
+
+    @property
+    def mixing_spec(self) -> str:
+        """:return: the mixing spec the run was configured with (whatever its label says)"""
+        return str(self.config.get("mixing", ""))
 
     def scores(self) -> tuple[np.ndarray, np.ndarray]:
         """:return: ``(steps, normalized scores)`` of the evaluations"""
@@ -89,10 +106,9 @@ class Run:
         steps, scores = self.progress[STEP_KEY], self.progress[SCORE_KEY]
         keep = ~np.isnan(scores) & ~np.isnan(steps)
         steps, scores = steps[keep], scores[keep]
-        # A resumed run may log a step twice: keep the last value of each step.
-        _, last = np.unique(steps[::-1], return_index=True)
-        index = np.sort(len(steps) - 1 - last)
-        return steps[index], scores[index]
+        # A resumed run may log a step twice: keep the last value of each step, in the order of the steps.
+        unique_steps, last = np.unique(steps[::-1], return_index=True)
+        return unique_steps, scores[len(steps) - 1 - last]
 
     def final_score(self) -> float:
         """:return: the last evaluation's normalized score (NaN without evaluations)"""
@@ -162,9 +178,10 @@ def find_runs(patterns: list[str], include_unfinished: bool = False) -> list[Run
             if is_run_dir(match):
                 paths.add(os.path.normpath(match))
             elif os.path.isdir(match):
-                for root, _, _ in os.walk(match):
+                for root, folders, _ in os.walk(match):
                     if is_run_dir(root):
                         paths.add(os.path.normpath(root))
+                        folders.clear()  # not into a run's own folders: its checkpoints/ hold earlier copies of it
     if not paths:
         raise ValueError(f"No run folders (config.yml + progress.csv) found in {', '.join(patterns)}.")
     unfinished = sorted(path for path in paths if is_unfinished(path))
@@ -402,11 +419,25 @@ def pull_statistics(runs: list[Run]) -> list[list[Any]]:
             histories = [run.mixing_history[1] for run in group if len(run.mixing_history[1])]
             if not histories:
                 continue
-            arms = np.unique(np.round(np.concatenate(histories), 6))
+            # the strategy's arms (an arm it never pulled has share 0), and any other ratio the histories hold
+            declared = [arm for run in group for arm in _strategy_arms(run.mixing_spec)]
+            arms = np.unique(np.round(np.concatenate([*histories, np.asarray(declared, dtype=np.float64)]), 6))
             shares = np.array([[np.mean(np.isclose(ratios, arm)) for arm in arms] for ratios in histories])
             for arm, mean, std in zip(arms, shares.mean(axis=0), shares.std(axis=0), strict=True):
                 rows.append([task, method, float(arm), float(mean), float(std), len(histories)])
     return rows
+
+
+def _strategy_arms(spec: str) -> tuple[float, ...]:
+    """:return: the arms of the mixing strategy that ``spec`` builds (``road``: 0.1, ..., 0.5), or () without any"""
+    try:
+        from sb3_road.mixing import parse_mixing_spec
+
+        strategy = parse_mixing_spec(spec)
+    except Exception:  # a spec of another version, or one that names no strategy (``buffer``)
+        return ()
+    strategy = strategy[0] if isinstance(strategy, tuple) else strategy
+    return tuple(float(arm) for arm in getattr(strategy, "arms", None) or ())
 
 
 def pull_bar_layout(rows: list[list[Any]]) -> tuple[list[float], dict[str, tuple[np.ndarray, float, np.ndarray, np.ndarray]]]:
@@ -554,7 +585,8 @@ def plot_sensitivity(runs: list[Run], out: str) -> str:
 # ---------------------------------------------------------------------------------------------- aggregate
 def score_matrices(runs: list[Run]) -> tuple[dict[str, np.ndarray], list[str]]:
     """
-    Final scores as rliable wants them: one ``(n_seeds, n_tasks)`` matrix per method.
+    Final scores as rliable wants them: one ``(n_seeds, n_tasks)`` matrix per method, a row per seed that the
+    method has an evaluated run of on every task (a seed that misses a task is left out of that method's rows).
 
     :param runs: the runs
     :return: ``(method -> matrix, task names)``
@@ -564,16 +596,35 @@ def score_matrices(runs: list[Run]) -> tuple[dict[str, np.ndarray], list[str]]:
     methods = sorted({method for per_task in groups.values() for method in per_task})
     matrices: dict[str, np.ndarray] = {}
     for method in methods:
-        columns = []
+        by_seed = []  # per task: seed -> final score, over the runs that were evaluated
         for task in tasks:
-            scores = [run.final_score() for run in sorted(groups[task].get(method, []), key=lambda r: str(r.seed))]
-            scores = [score for score in scores if not math.isnan(score)]
+            scores: dict[Any, float] = {}
+            for run in groups[task].get(method, []):
+                score = run.final_score()
+                if math.isnan(score):
+                    continue
+                if run.seed in scores:
+                    raise ValueError(
+                        f"Two runs of {method!r} on {task!r} have seed {run.seed!r} (one is {run.path}): a row of the "
+                        "aggregate is one seed. Give one run folder per seed (a seed run in two folders is two runs)."
+                    )
+                scores[run.seed] = score
             if not scores:
                 raise ValueError(f"Method {method!r} has no evaluated run on task {task!r}; aggregate needs every pair.")
-            columns.append(scores)
-        n_seeds = min(len(column) for column in columns)
-        matrices[method] = np.array([column[:n_seeds] for column in columns], dtype=np.float64).T
+            by_seed.append(scores)
+        seeds = sorted(set.intersection(*(set(scores) for scores in by_seed)), key=_seed_order)
+        if not seeds:
+            raise ValueError(
+                f"Method {method!r} has no seed that was evaluated on every task ({', '.join(tasks)}); a row of the "
+                "aggregate is one seed's scores on all tasks."
+            )
+        matrices[method] = np.array([[scores[seed] for scores in by_seed] for seed in seeds], dtype=np.float64)
     return matrices, tasks
+
+
+def _seed_order(seed: Any) -> tuple[int, Any]:
+    """:return: a sort key that puts integer seeds in numeric order (2 before 10), then the others as text"""
+    return (0, int(seed)) if isinstance(seed, int) and not isinstance(seed, bool) else (1, str(seed))
 
 
 def aggregate_statistics(runs: list[Run], reps: int = 2000, seed: int = 0) -> tuple[list[list[Any]], list[list[Any]]]:
@@ -618,7 +669,7 @@ def aggregate_statistics(runs: list[Run], reps: int = 2000, seed: int = 0) -> tu
     improvement_rows = []
     # P(bandit > other) when the runs hold both kinds (what the paper's claim needs; all pairs grow like n^2 and
     # each is a bootstrap), else every ordered pair
-    adaptive = {method for method in matrices if _is_adaptive(method)}
+    adaptive = _adaptive_methods(runs, matrices)
     wanted = (lambda x, y: x in adaptive and y not in adaptive) if 0 < len(adaptive) < len(matrices) else (lambda x, y: x != y)
     pairs = {f"{x},{y}": (matrices[x], matrices[y]) for x in sorted(matrices) for y in sorted(matrices) if wanted(x, y)}
     if pairs:
@@ -652,9 +703,17 @@ def _global_numpy_seed(seed: int) -> Iterator[None]:
         np.random.set_state(state)
 
 
-def _is_adaptive(method: str) -> bool:
-    """:return: whether a method name (``algo/`` prefix allowed) is a bandit strategy, one with an exploration parameter"""
-    return exploration_parameter(method.split("/", 1)[-1]) is not None
+def _adaptive_methods(runs: list[Run], methods: "dict[str, Any]") -> set[str]:
+    """
+    :return: the methods whose runs ran a bandit strategy (a spec with an exploration parameter): read from the
+        runs' mixing specs, so that a labelled run (``pex+road``, ``ROAD every 5 episodes``) counts by what it ran
+    """
+    adaptive = set()
+    for per_task in _group(runs).values():
+        for method, group in per_task.items():
+            if method in methods and any(exploration_parameter(run.mixing_spec) is not None for run in group):
+                adaptive.add(method)
+    return adaptive
 
 
 def plot_aggregate(runs: list[Run], out: str, reps: int = 2000, seed: int = 0) -> str:

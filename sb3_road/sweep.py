@@ -172,6 +172,12 @@ class Grid:
                 except ValueError as error:
                     raise ValueError(f"{self.path}: cell {cell_name(named)}: {error}") from error
                 named.update({key: config[key] for key in ("algo", "mixing", "seed")})
+                others = {k: v for k, v in named.items() if k not in NAMED_AXES and len(self.axes.get(k, ())) > 1}
+                if others and not config.get("label"):
+                    # `sb3-road plot` groups runs by label, else spec: cells that differ in another axis
+                    # (cql_min_q_weight: [1, 5]) must not be drawn as seeds of one method
+                    overrides["label"] = " ".join([str(config["mixing"]), *(f"{k}={_short(v)}" for k, v in others.items())])
+                    config = resolve_config(self.base, overrides, task["env"])
                 cells.append(Cell(name=cell_name(named), axes=axes, config=config))
         return cells
 

@@ -213,32 +213,89 @@ def test_tasks_by_algo_pools_two_backbones(tmp_path):
     assert {r["task"] for r in curves} == {"Task-v0 (calql)", "Task-v0 (cql)"}
 
 
+def test_a_folder_search_stops_at_each_run_and_a_pretraining_is_its_own_method(tmp_path):
+    # a run's checkpoints/ hold earlier copies of its config.yml and progress.csv: not runs of their own
+    run = write_run(tmp_path / "finetune", "road_s0", seed=0, evals=[(0, 0.1), (100, 0.5), (200, 0.9)])
+    copy = os.path.join(run, "checkpoints", "ckpt-100")
+    os.makedirs(copy)
+    for name in ("config.yml", "progress.csv"):
+        with open(os.path.join(run, name)) as source, open(os.path.join(copy, name), "w") as target:
+            target.write(source.read())
+    # run_study.py / sb3-road sweep save a task's pre-training with a placeholder spec and no online phase
+    pretraining = write_run(tmp_path / "pretrain", "s0", mixing="fixed:0.5", seed=0, evals=[(0, 0.1)])
+    with open(os.path.join(pretraining, "config.yml")) as file:
+        config = yaml.safe_load(file)
+    with open(os.path.join(pretraining, "config.yml"), "w") as file:
+        yaml.safe_dump({**config, "online_steps": 0}, file)
+    runs = plots.find_runs([str(tmp_path)])
+    found = [os.path.relpath(r.path, tmp_path) for r in runs]
+    assert found == [os.path.join("finetune", "road_s0"), os.path.join("pretrain", "s0")]
+    assert [r.method() for r in runs] == ["road", plots.PRETRAINING]
+
+
+def test_the_steps_of_a_run_come_in_order_with_the_last_value_of_a_repeated_one(tmp_path):
+    # rows out of step order (an evaluation at 300 before the 200 and 350 of a process that went on with another
+    # --eval-every), and a step logged twice (300 again: its last value counts)
+    write_run(tmp_path, "r", evals=[(100, 0.1), (300, 0.9), (200, 0.5), (350, 0.6), (300, 0.7), (500, 0.8)])
+    steps, scores = plots.find_runs([str(tmp_path / "r")])[0].scores()
+    assert steps.tolist() == [100, 200, 300, 350, 500] and scores.tolist() == pytest.approx([0.1, 0.5, 0.7, 0.6, 0.8])
+
+
+def test_the_aggregate_pairs_scores_by_seed(tmp_path):
+    # task A evaluated seeds 0, 2 and 10, task B seeds 2 and 10 (its seed 0 has no evaluation): a row per seed that
+    # both tasks evaluated, in numeric order (2 before 10), each holding that seed's two scores
+    finals = {("A-v0", 0): 0.1, ("A-v0", 2): 0.2, ("A-v0", 10): 0.3, ("B-v0", 0): None, ("B-v0", 2): 0.6, ("B-v0", 10): 0.7}
+    for (task, seed), final in finals.items():
+        write_run(tmp_path, f"{task}_{seed}", env=task, seed=seed, evals=[(10, final)] if final else [])
+    matrices, tasks = plots.score_matrices(plots.find_runs([str(tmp_path)]))
+    assert tasks == ["A-v0", "B-v0"]
+    assert matrices["road"].tolist() == [[0.2, 0.6], [0.3, 0.7]]
+    (row,) = [r for r in plots.fixed_average_statistics(plots.find_runs([str(tmp_path)])) if r[0] == "road"]
+    assert row[1] == pytest.approx(np.mean([0.4, 0.5])) and row[3] == 2  # seeds 2 and 10
+    # a seed twice for one method and task (two folders' runs) is not two seeds
+    write_run(tmp_path, "B-v0_2_again", env="B-v0", seed=2, evals=[(10, 0.9)])
+    with pytest.raises(ValueError, match="Two runs of 'road' on 'B-v0' have seed 2"):
+        plots.score_matrices(plots.find_runs([str(tmp_path)]))
+
+
+def test_labelled_bandit_runs_count_as_bandits_in_the_aggregate(tmp_path):
+    # PEX's rows carry labels; the probability of improvement is of the bandit (by its spec) over the others
+    import_or_fail_in_ci("rliable")
+    for seed in range(3):
+        write_run(tmp_path, f"r{seed}", mixing="road:bonus=paper", label="pex+road", seed=seed, evals=[(10, 0.9)])
+        write_run(tmp_path, f"f{seed}", mixing="fixed:0.5", label="pex+fixed:0.5", seed=seed, evals=[(10, 0.1)])
+    _, improvement = plots.aggregate_statistics(plots.find_runs([str(tmp_path)]), reps=100)
+    assert [(row[0], row[1]) for row in improvement] == [("pex+road", "pex+fixed:0.5")]
+    assert improvement[0][2] == pytest.approx(1.0)
+
+
 def test_pulls(tmp_path):
-    # seed 0 pulls 0.1 three times out of four, seed 1 half and half; 0.5 is never pulled by seed 0
+    # seed 0 pulls 0.1 three times out of four, seed 1 half and half; road's arms 0.2-0.4 are never pulled: they
+    # are bars of height 0, and the uniform share is over road's five arms
     write_run(tmp_path, "r0", seed=0, history=[(10, 0.1, 0.0), (20, 0.1, 1.0), (30, 0.1, 0.0), (40, 0.5, 1.0)])
     write_run(tmp_path, "r1", seed=1, history=[(10, 0.1, 0.0), (20, 0.5, 1.0)])
     write_run(tmp_path, "f", mixing="fixed:0.3", evals=[(0, 0.1)])  # no history: left out
     rows = read_csv(plots.plot([str(tmp_path / "*")], str(tmp_path / "p.png"), kind="pulls"))
     assert os.path.getsize(tmp_path / "p.png") > 1000
-    assert [(r["method"], float(r["m"])) for r in rows] == [("road", 0.1), ("road", 0.5)]
-    assert [float(r["mean_share"]) for r in rows] == pytest.approx([0.625, 0.375])
-    assert [float(r["std_share"]) for r in rows] == pytest.approx([0.125, 0.125])
+    assert [(r["method"], float(r["m"])) for r in rows] == [("road", m) for m in (0.1, 0.2, 0.3, 0.4, 0.5)]
+    assert [float(r["mean_share"]) for r in rows] == pytest.approx([0.625, 0, 0, 0, 0.375])
+    assert [float(r["std_share"]) for r in rows] == pytest.approx([0.125, 0, 0, 0, 0.125])
     assert {r["n_seeds"] for r in rows} == {"2"}
 
 
 def test_pulls_with_different_arm_sets(tmp_path):
-    # each bar stands over its own arm: road's 0.2 and road:arms=...'s 0.3 share no slot, 0.1 is common to both
+    # each bar stands over its own arm: road's arms are 0.1-0.5, road:arms=0.1,0.3's two of them
     write_run(tmp_path, "a", seed=0, history=[(10, 0.1, 0.0), (20, 0.2, 1.0), (30, 0.2, 0.0), (40, 0.1, 1.0)])
     write_run(tmp_path, "b", mixing="road:arms=0.1,0.3", seed=0, history=[(10, 0.1, 0.0), (20, 0.3, 1.0), (30, 0.3, 0.0)])
     rows = plots.pull_statistics(plots.find_runs([str(tmp_path / "*")]))
     arms, bars = plots.pull_bar_layout(rows)
-    assert arms == pytest.approx([0.1, 0.2, 0.3])
+    assert arms == pytest.approx([0.1, 0.2, 0.3, 0.4, 0.5])
     assert list(bars) == ["road", "road:arms=0.1,0.3"]
     (pos_a, width, shares_a, _), (pos_b, _, shares_b, _) = bars["road"], bars["road:arms=0.1,0.3"]
     assert width == pytest.approx(0.4)
-    assert pos_a == pytest.approx([0 - 0.2, 1 - 0.2])  # arms 0.1 and 0.2, left of each slot's centre
+    assert pos_a == pytest.approx([0 - 0.2, 1 - 0.2, 2 - 0.2, 3 - 0.2, 4 - 0.2])  # left of each slot's centre
     assert pos_b == pytest.approx([0 + 0.2, 2 + 0.2])  # arms 0.1 and 0.3: the third slot, not the second
-    assert shares_a == pytest.approx([0.5, 0.5])
+    assert shares_a == pytest.approx([0.5, 0.5, 0, 0, 0])
     assert shares_b == pytest.approx([1 / 3, 2 / 3])
     plots.plot([str(tmp_path / "*")], str(tmp_path / "p.png"), kind="pulls")
     assert os.path.getsize(tmp_path / "p.png") > 1000

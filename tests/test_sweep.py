@@ -194,6 +194,11 @@ def test_the_documented_grids_resolve(grid_dir):
         for values in axes.values():
             n_cells *= len(values)
         assert len(cells) == n_cells and len({cell.name for cell in cells}) == n_cells
+        if "cql_min_q_weight" in axes:  # plotted apart: a label per value of the extra axis
+            labels = {cell.config["label"] for cell in cells if cell.config["mixing"] == "road"}
+            assert labels == {"road cql_min_q_weight=1", "road cql_min_q_weight=5"}
+        else:
+            assert all(not cell.config.get("label") for cell in cells)
 
 
 def test_ray_is_imported_only_to_run_a_sweep(grid_dir):
