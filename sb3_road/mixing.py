@@ -179,23 +179,68 @@ class MixingStrategy(ABC):
         """:return: how many times each arm was chosen and updated, None for a schedule."""
         return None
 
+    def settings(self) -> dict[str, Any]:
+        """
+        :return: the constructor's arguments but the seed, as the strategy holds them (an argument it keeps under
+            another name is left out), JSON-friendly: what a restored state must have been saved with
+        """
+        settings: dict[str, Any] = {}
+        for name, parameter in inspect.signature(type(self).__init__).parameters.items():
+            if name in ("self", "seed") or parameter.kind in (parameter.VAR_POSITIONAL, parameter.VAR_KEYWORD):
+                continue
+            value = getattr(self, name, None)
+            if isinstance(value, (tuple, list, np.ndarray)):
+                value = [v.item() if isinstance(v, np.generic) else v for v in value]
+            elif isinstance(value, np.generic):
+                value = value.item()
+            if value is None or isinstance(value, (bool, int, float, str, list)):
+                settings[name] = value
+        return settings
+
     def state_dict(self) -> dict[str, Any]:
         """:return: the whole state as JSON-friendly Python objects."""
-        return {"strategy": self.name, "history": [list(item) for item in self.history], "last_choice": self._last_choice}
+        return {
+            "strategy": self.name,
+            "settings": self.settings(),
+            "history": [list(item) for item in self.history],
+            "last_choice": self._last_choice,
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """
         Restore a state made by :meth:`state_dict` of a strategy built with the same arguments.
 
         :param state: the state
+        :raises ValueError: as :meth:`check_state_dict`
+        """
+        self.check_state_dict(state)
+        self.history = [list(item) for item in state["history"]]
+        self._last_choice = state["last_choice"]
+
+    def check_state_dict(self, state: dict[str, Any]) -> None:
+        """
+        Check, without changing anything, that :meth:`load_state_dict` can take ``state``.
+
+        :param state: a state made by :meth:`state_dict`
+        :raises ValueError: for another strategy's state, or one saved with other settings (``c``, ``bonus``,
+            ``window``, ...; a setting that either side leaves unset, such as Decreasing's ``total_timesteps`` before
+            ``learn()``, is not compared). States saved before the settings were recorded are not checked.
         """
         if state.get("strategy") != self.name:
             raise ValueError(
                 f"`state` belongs to strategy {state.get('strategy')!r}, cannot load it into {self.name!r}; "
                 "build the same strategy as the saved run"
             )
-        self.history = [list(item) for item in state["history"]]
-        self._last_choice = state["last_choice"]
+        mine = self.settings()
+        saved = state.get("settings") or {}
+        differ = sorted(
+            key for key in saved.keys() & mine.keys() if None not in (saved[key], mine[key]) and saved[key] != mine[key]
+        )
+        if differ:
+            raise ValueError(
+                f"`state` was saved by {self.name!r} with {', '.join(f'{k}={saved[k]!r}' for k in differ)}; this one has "
+                f"{', '.join(f'{k}={mine[k]!r}' for k in differ)}: build the same strategy as the saved run"
+            )
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"

@@ -46,6 +46,7 @@ from sb3_road.common.checkpoints import (
     CheckpointError,
     EnvStepError,
     ResumableEnv,
+    check_mixing_state,
     checkpoint_name,
     checkpoint_size_estimate,
     dataset_checksum,
@@ -762,6 +763,11 @@ def _run(
                 f"--resume {out}: the offline dataset {resolved['dataset']!r} changed since the run's checkpoint was "
                 "written (its checksum differs); resume with the dataset the run started with, or start a new run."
             )
+        if mixing_callback is not None:  # a strategy built otherwise (even with --force) leaves the folder as it was
+            try:
+                check_mixing_state(checkpoint, mixing_callback)
+            except ValueError as error:
+                raise ValueError(f"--resume {out}: {error}") from error
     elif finished_before:
         raise ValueError(f"--resume {out}: the run has no checkpoint to continue from ({CHECKPOINTS}/ is empty).")
 

@@ -221,6 +221,22 @@ def test_bad_input_row(tmp_path, local_minari_store, monkeypatch, capsys, name, 
     assert [p for p in listing(tmp_path) if p != "minari"] == [p for p in before if p != "minari"]
 
 
+def test_resume_with_another_bandit_is_refused_even_with_force(tmp_path, capsys):
+    # the saved counts and values were made with c = 1: --force does not make them another bandit's, and the
+    # refusal comes before the folder changes (config.yml keeps the saved spec, so a plain --resume still works)
+    out = tmp_path / "run"
+    assert main(train(write_npz(tmp_path / "d.npz"), out, "--mixing", "road", "--checkpoint-every", "20")) == 0
+    capsys.readouterr()
+    before = {name: (out / name).read_bytes() for name in ("progress.csv", "config.yml", "mixing_state.json")}
+    argv = ["train", "--resume", str(out), "--online-steps", "60", "--mixing", "road:c=2", "--force", "--no-progress"]
+    with pytest.warns(UserWarning, match="no longer the saved run"):
+        code = main(argv)
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "c=1.0; this one has c=2.0" in err and len(err.splitlines()) == 1
+    assert {name: (out / name).read_bytes() for name in before} == before
+    assert not (out / "RUNNING").exists()
+
+
 def test_resume_with_another_config_needs_force(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(train(write_npz(tmp_path / "d.npz"), out, "--checkpoint-every", "20")) == 0

@@ -167,6 +167,25 @@ def test_several_envs():
     assert model.replay_buffer.offline_fraction == callback.mixing_ratio
 
 
+def test_step_intervals_keep_to_their_grid_with_several_envs():
+    # 4 envs add 4 steps a step: intervals of 10 steps end at the first step at or past 10, 20, 30, ... (12, 20,
+    # 32, 40), not 12 steps after the last end each time (12, 24, 36, 48)
+    model = SAC(
+        "MlpPolicy",
+        make_vec_env(short_pendulum, n_envs=4),
+        replay_buffer_class=MixedReplayBuffer,
+        replay_buffer_kwargs=dict(dataset=random_dataset()),
+        learning_starts=4 * EPISODE,
+        batch_size=32,
+        policy_kwargs=dict(net_arch=[32, 32]),
+        seed=0,
+    )
+    callback = MixingCallback(UCB(seed=0), update_every_steps=10)
+    model.learn(4 * EPISODE * 2, callback=callback)  # episodes end at env steps 80 and 160 (all 4 envs at once)
+    assert [step for step, _, _ in callback.history] == [80, 160]  # the intervals with a finished episode
+    assert callback._interval_start == 160
+
+
 def test_no_finished_episode_means_no_update():
     model = make_model()
     callback = MixingCallback(UCB(seed=0), update_every_steps=5)
@@ -321,6 +340,16 @@ def test_bad_strategy_and_state():
         ROADCallback(update_every_episodes=2).load_state_dict(state)
     with pytest.raises(ValueError, match="strategy"):
         MixingCallback(Uniform()).load_state_dict(state)
+    # the saved bandit's settings and reward must be the new one's: its counts and values were made with them
+    with pytest.raises(ValueError, match=r"bonus='ucb1', c=1.0; this one has bonus='paper', c=5.0"):
+        ROADCallback(bonus="paper", c=5).load_state_dict(state)
+    saved = {**state, "reward": "return"}
+    with pytest.raises(ValueError, match="rewards are 'return', this callback's 'success'"):
+        ROADCallback(reward="success").load_state_dict(saved)
+    callback = ROADCallback(seed=0)  # reward resolved at learn(): a dataset with reference scores gives normalized_return
+    callback.load_state_dict(saved)
+    with pytest.raises(ValueError, match="rewards are 'return', this callback's 'normalized_return'"):
+        make_model(dataset=random_dataset(ref_scores=(-1000.0, 0.0))).learn(EPISODE, callback=callback)
 
 
 def _uniform_choices(model_seed: int, callback_seed: int | None) -> list[float]:

@@ -89,6 +89,7 @@ class MixingCallback(BaseCallback):
         self._arm_keys = [(f"road/value/{arm:g}", f"road/count/{arm:g}") for arm in arms]
         self._interval_start = -1  # env step at which the interval began; -1 before the first learn()
         self._resumed = False  # set by load_state_dict(resumed=True): the next learn() continues a checkpoint
+        self._saved_reward: str | None = None  # the reward of a loaded state
 
     # --- wiring -------------------------------------------------------------------------------------------------
 
@@ -115,6 +116,7 @@ class MixingCallback(BaseCallback):
                 "and this buffer's dataset has none; use reward='return' or give the dataset its reference scores"
             )
         self._buffer = buffer
+        self._check_reward(self._saved_reward)  # a state loaded before learn() resolved the reward
 
     def _progress(self) -> TrainingProgress:
         return TrainingProgress(int(self.model.num_timesteps), int(getattr(self.model, "_total_timesteps", 0)))
@@ -183,7 +185,12 @@ class MixingCallback(BaseCallback):
 
     def _end_interval(self) -> None:
         step = int(self.model.num_timesteps)
-        self._interval_start = step
+        if self.update_every_steps is not None:
+            # on the grid start + k N: with several envs a step adds n_envs, and restarting the count at `step`
+            # would make every interval longer than N (12 steps for N=10 and 4 envs)
+            self._interval_start = step - (step - self._interval_start) % self.update_every_steps
+        else:
+            self._interval_start = step
         if not self._episode_rewards:
             return  # no finished episode: no update, m stays
         reward = self._interval_reward()
@@ -229,18 +236,38 @@ class MixingCallback(BaseCallback):
         :param resumed: the next ``learn()`` continues the very step at which the state was saved (a checkpoint
             of an interrupted run): it keeps the fraction in play instead of asking the strategy again
         """
-        for key in ("update_every_episodes", "update_every_steps"):
-            if state[key] != getattr(self, key):
-                raise ValueError(
-                    f"The saved state has {key}={state[key]}, this callback {key}={getattr(self, key)}; build the callback "
-                    "with the saved run's arguments"
-                )
+        self.check_state_dict(state)
+        self._saved_reward = state.get("reward")
         self.strategy.load_state_dict(state["strategy"])
         self.history = [(int(step), float(m), float(reward)) for step, m, reward in state["history"]]
         self.mixing_ratio = state["mixing_ratio"]
         self._episode_rewards = [float(r) for r in state["episode_rewards"]]
         self._interval_start = state["interval_start"]
         self._resumed = bool(resumed)
+
+    def check_state_dict(self, state: dict[str, Any]) -> None:
+        """
+        Check, without changing anything, that :meth:`load_state_dict` can take ``state``: the same interval, the
+        same reward (once this callback has resolved its own), and a strategy that can take the saved one's state.
+
+        :param state: a state made by :meth:`state_dict`
+        :raises ValueError: naming what differs
+        """
+        for key in ("update_every_episodes", "update_every_steps"):
+            if state[key] != getattr(self, key):
+                raise ValueError(
+                    f"The saved state has {key}={state[key]}, this callback {key}={getattr(self, key)}; build the callback "
+                    "with the saved run's arguments"
+                )
+        self._check_reward(state.get("reward"))
+        self.strategy.check_state_dict(state["strategy"])
+
+    def _check_reward(self, saved: str | None) -> None:
+        if saved is not None and self.reward is not None and saved != self.reward:
+            raise ValueError(
+                f"The saved state's rewards are {saved!r}, this callback's {self.reward!r}: its arm values would mix the "
+                f"two; build the callback with reward={saved!r}"
+            )
 
     def save_mixing_state(self, path: str | os.PathLike) -> None:
         """

@@ -513,6 +513,22 @@ def _load_buffer(buffer: ReplayBuffer, arrays: Any, path: str) -> None:
         buffer._episode_lengths[:] = arrays["_episode_lengths"]
 
 
+def check_mixing_state(path: str, mixing_callback: Any) -> None:
+    """
+    Check, without changing anything, that the mixing state of the checkpoint ``path`` fits ``mixing_callback``
+    (the same interval, reward and strategy settings), so that a resumed run can refuse a misfit before it touches
+    its folder. A checkpoint without a mixing state is :func:`load_checkpoint`'s to refuse.
+
+    :param path: the checkpoint folder
+    :param mixing_callback: the :class:`~sb3_road.common.callbacks.MixingCallback` that would load it
+    :raises ValueError: naming what differs
+    """
+    mixing_path = os.path.join(path, "mixing_state.json")
+    if os.path.isfile(mixing_path):
+        with open(mixing_path) as file:
+            mixing_callback.check_state_dict(json.load(file))
+
+
 def load_checkpoint(
     path: str,
     model: Any,
