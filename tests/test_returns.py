@@ -36,6 +36,14 @@ def test_sparse_all_failure_rule():
     np.testing.assert_allclose(returns, [-5 - 2.5 - 1.25 + 0.625, -5 - 2.5 + 1.25, -5 + 2.5, 5.0])
 
 
+def test_the_all_failure_rule_holds_for_float32_rewards_of_any_bias():
+    # the buffer scales float32 dataset rewards: 0 * 10 + (-0.1) is float32(-0.1), not the float64 -0.1
+    rewards = np.zeros(3, dtype=np.float32) * 10.0 + (-0.1)
+    assert rewards.dtype == np.float32 and float(rewards[0]) != -0.1
+    returns = discounted_returns_to_go(rewards, terminated=False, gamma=0.9, failure_reward=0.0 * 10.0 + (-0.1))
+    np.testing.assert_allclose(returns, np.full(3, -1.0), rtol=1e-6)  # -0.1 / (1 - 0.9)
+
+
 def test_episode_split():
     rewards = np.array([1.0, 1.0, 0.0, 2.0], dtype=np.float32)
     terminals = np.array([False, True, False, False])

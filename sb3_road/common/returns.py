@@ -28,12 +28,18 @@ def discounted_returns_to_go(
     :param timeout_bootstrap: bootstrap a time-limited episode's tail with its last reward
     :return: returns-to-go, float32 array of shape (T,)
     """
+    # compared in float32, as the authors' code does: float32 rewards scaled and biased (bias -0.1) are not equal to
+    # the float64 failure reward, and the rule would never fire
+    if (
+        failure_reward is not None
+        and len(rewards)
+        and np.all(np.asarray(rewards, dtype=np.float32) == np.float32(failure_reward))
+    ):
+        return np.full(len(rewards), failure_reward / (1.0 - gamma), dtype=np.float32)
     rewards = np.asarray(rewards, dtype=np.float64)
     length = len(rewards)
     if length == 0:
         return np.zeros(0, dtype=np.float32)
-    if failure_reward is not None and np.all(rewards == failure_reward):
-        return np.full(length, failure_reward / (1.0 - gamma), dtype=np.float32)
     returns = np.empty(length, dtype=np.float64)
     # the return after the last step: nothing, or (bootstrapped) its reward repeated forever, r_T / (1 - gamma)
     tail = rewards[-1] / (1.0 - gamma) if timeout_bootstrap and not terminated else 0.0
