@@ -388,6 +388,8 @@ def normalize_config(config: dict[str, Any]) -> dict[str, Any]:
 
     for key, default in RUN_DEFAULTS.items():
         config.setdefault(key, copy.deepcopy(default))
+    if config.get("env") is not None and not isinstance(config["env"], str):
+        raise ValueError(f"'env' must be a Gymnasium id (a string), got {config['env']!r}; e.g. env: Pendulum-v1.")
     config["algo"] = str(config["algo"]).lower()
     cls = algorithm_class(config["algo"])
     allowed = set(RUN_DEFAULTS) | algorithm_arguments(cls) | {"replay_buffer_kwargs"}
@@ -589,7 +591,15 @@ def make_env_factory(env_id: str, env_kwargs: dict[str, Any] | None = None):
     kwargs = dict(env_kwargs or {})
 
     def make_env() -> "gym.Env":
-        env = gym.make(env_id, **kwargs)
+        try:
+            env = gym.make(env_id, **kwargs)
+        except TypeError as error:  # an argument the environment does not take, or one of the wrong type
+            if not kwargs:
+                raise
+            raise ValueError(
+                f"The environment {env_id!r} does not take env_kwargs {kwargs!r}: {' '.join(str(error).split())}. "
+                "Give only the arguments of its constructor."
+            ) from error
         if isinstance(env.observation_space, gym.spaces.Dict):
             env = gym.wrappers.FlattenObservation(env)
         return env

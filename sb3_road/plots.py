@@ -256,6 +256,20 @@ def _save(figure, out: str) -> None:
     os.replace(temporary, out)
 
 
+def _check_out(out: str) -> None:
+    """:raises ValueError: when ``out`` cannot be an image file: empty, a folder, or under a file"""
+    if not out or os.path.basename(out) in ("", ".", ".."):
+        raise ValueError(f"--out {out!r}: give the path of an image file, e.g. fig/curves.png.")
+    if os.path.isdir(out):
+        example = os.path.join(out, "curves.png")
+        raise ValueError(f"--out {out!r} is a folder: give the path of an image file in it, e.g. {example}.")
+    parent = os.path.dirname(os.path.abspath(out))
+    while parent and not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if parent and not os.path.isdir(parent):
+        raise ValueError(f"--out {out!r} cannot be written: {parent} is a file, not a folder.")
+
+
 def csv_path_for(out: str) -> str:
     """:return: where the numbers behind the figure ``out`` go"""
     return os.path.splitext(out)[0] + ".csv"
@@ -837,6 +851,9 @@ def plot(
     """
     if kind not in PLOTTERS:
         raise ValueError(f"Unknown plot kind {kind!r}; choose one of {', '.join(PLOT_KINDS)}.")
+    _check_out(out)
+    if kind == "aggregate" and (isinstance(reps, bool) or not isinstance(reps, int) or reps < 1):
+        raise ValueError(f"reps (--reps) must be a whole number of bootstrap draws, at least 1, got {reps!r}; e.g. 2000.")
     runs = find_runs(patterns, include_unfinished=include_unfinished)
     for run in runs:
         run.algo_in_task = tasks_by_algo

@@ -39,6 +39,7 @@ import itertools
 import json
 import math
 import os
+import re
 import shutil
 import socket
 import sys
@@ -247,6 +248,11 @@ def load_grid(path: str | os.PathLike) -> Grid:
     if not os.path.isfile(base):
         raise ValueError(f"{path}: the base configuration {content['base']!r} does not exist ({base}).")
     name = str(content.get("name") or os.path.splitext(os.path.basename(path))[0])
+    if not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]*", name):  # it names folders: the sweep's and Tune's
+        raise ValueError(
+            f"{path}: 'name' {name!r} must be a plain folder name (letters, digits, '_', '-', '.'; no '/' or '..'), "
+            "e.g. name: study-cpu."
+        )
     imports = content.get("imports") or []
     if isinstance(imports, str):
         imports = [imports]

@@ -45,6 +45,7 @@ from stable_baselines3.common.logger import CSVOutputFormat
 from sb3_road.common.checkpoints import (
     CheckpointError,
     EnvStepError,
+    EnvStepGuard,
     ResumableEnv,
     check_mixing_state,
     checkpoint_name,
@@ -147,7 +148,8 @@ class Evaluator:
         self.dataset = info.dataset
         self.n_episodes = n_episodes
         self.seed = seed
-        self.env = DummyVecEnv([lambda: Monitor(info.make_env()) for _ in range(n_envs)])
+        # a step that raises is the environment's fault, told apart from the run's own errors (EnvStepError)
+        self.env = DummyVecEnv([lambda: EnvStepGuard(Monitor(info.make_env())) for _ in range(n_envs)])
 
     def episode_seed(self, step: int) -> int:
         """:return: the seed of the first environment copy at an evaluation at ``step`` (copy ``i`` gets ``+ i``)"""
@@ -699,8 +701,16 @@ def train_run(
     if resume is not None:
         check_resume_dir(resume)
         out = resume
-        with open(os.path.join(resume, "config.yml")) as file:
-            saved = yaml.safe_load(file)
+        try:
+            with open(os.path.join(resume, "config.yml")) as file:
+                saved = yaml.safe_load(file)
+        except yaml.YAMLError as error:
+            raise ValueError(
+                f"--resume {resume}: its config.yml does not parse ({' '.join(str(error).split())}); the run folder is "
+                "damaged. Restore config.yml (a checkpoint's copy under checkpoints/ will do), or start a new run."
+            ) from error
+        if not isinstance(saved, dict):
+            raise ValueError(f"--resume {resume}: its config.yml holds no configuration; the run folder is damaged.")
         changed = sorted(
             key for key, value in (overrides or {}).items() if key not in RESUMABLE_KEYS and saved.get(key) != value
         )
@@ -830,7 +840,14 @@ def _run(
     try:
         _pretrain(model, resolved, every, save, progress_bar)
         if not run_state["start_evaluated"]:
-            monitor.evaluate()  # the score after offline pre-training, at online step 0
+            try:
+                monitor.evaluate()  # the score after offline pre-training, at online step 0
+            except EnvStepError as error:
+                path = save()  # the pre-training is not lost
+                raise TrainingStopped(
+                    f"{error} in the evaluation after pre-training; a checkpoint was written to {path} before exiting. "
+                    f"Fix the environment, then continue with `sb3-road train --resume {out}`."
+                ) from error
             run_state["start_evaluated"] = True
             if every > 0:
                 save()  # the end of pre-training

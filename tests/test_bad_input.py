@@ -254,3 +254,72 @@ def test_resume_with_another_config_needs_force(tmp_path, capsys):
 
     config = yaml.safe_load((out / "config.yml").read_text())
     assert config["learning_rate"] == 1e-3 and config["online_steps"] == 60
+
+
+def test_environment_arguments_it_does_not_take_fail_before_the_folder(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = main(train(write_npz(tmp_path / "d.npz"), out, "-p", "env_kwargs={speed: 2}"))
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "does not take env_kwargs {'speed': 2}" in err and len(err.splitlines()) == 1
+    assert not out.exists()
+    code = main(train(tmp_path / "d.npz", out, "-p", "env=[sb3_road/PointEnv-v0]"))
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "'env' must be a Gymnasium id (a string)" in err and not out.exists()
+
+
+def test_an_evaluation_environment_that_breaks_stops_the_run_with_a_checkpoint(tmp_path, capsys):
+    # max_steps of the wrong type: PointEnv's step() raises when it compares it; the first evaluation (after
+    # pre-training) meets it, and the pre-training is kept in a checkpoint for --resume
+    out = tmp_path / "run"
+    code = main(train(write_npz(tmp_path / "d.npz"), out, "-p", "env_kwargs={max_steps: many}"))
+    err = capsys.readouterr().err.strip()
+    assert code == 3 and len(err.splitlines()) == 1
+    assert "step() raised TypeError" in err and "in the evaluation after pre-training" in err
+    assert f"sb3-road train --resume {out}" in err and os.listdir(out / "checkpoints")
+
+
+def test_a_damaged_run_folder_is_named_on_resume(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(train(write_npz(tmp_path / "d.npz"), out, "--checkpoint-every", "20")) == 0
+    capsys.readouterr()
+    (checkpoint,) = os.listdir(out / "checkpoints")
+    os.remove(out / "checkpoints" / checkpoint / "model.pt")
+    before = sorted(os.listdir(out))
+    assert main(["train", "--resume", str(out), "--online-steps", "60", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "is damaged: it lacks model.pt" in err and len(err.splitlines()) == 1 and sorted(os.listdir(out)) == before
+    (out / "config.yml").write_text("seed: [0\n")
+    assert main(["train", "--resume", str(out), "--online-steps", "60", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "its config.yml does not parse" in err and len(err.splitlines()) == 1
+
+
+def test_plot_outputs_that_cannot_be_images(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(train(write_npz(tmp_path / "d.npz"), run)) == 0
+    (tmp_path / "afile").write_text("")
+    (tmp_path / "folder").mkdir()
+    cases = [
+        ([str(tmp_path / "afile" / "f.png")], "is a file, not a folder"),
+        ([str(tmp_path / "folder")], "is a folder: give the path of an image file"),
+        ([""], "give the path of an image file"),
+        ([str(tmp_path / "a.png"), "--kind", "aggregate", "--reps", "0"], "--reps) must be a whole number"),
+    ]
+    capsys.readouterr()
+    for out, message in cases:
+        assert main(["plot", str(run), "--out", *out]) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1
+    assert sorted(os.listdir(tmp_path)) == ["afile", "d.npz", "folder", "run"] and not os.listdir(tmp_path / "folder")
+
+
+@pytest.mark.parametrize("dataset_id", ["noversion-id", "bad id-v0", "../../escape-v0", "/absolute/x-v0"])
+def test_collect_refuses_an_id_that_is_not_a_minari_id_before_writing(tmp_path, monkeypatch, capsys, dataset_id):
+    store = tmp_path / "store" / "minari"
+    store.mkdir(parents=True)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(store))
+    argv = ["collect", "pointmaze-umaze-diverse", "--steps", "20", "--dataset-id", dataset_id, "--no-progress"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"--dataset-id {dataset_id!r} is not a Minari id" in err
+    assert not os.listdir(store) and sorted(os.listdir(tmp_path)) == ["store"] and os.listdir(tmp_path / "store") == ["minari"]

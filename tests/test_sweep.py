@@ -201,6 +201,16 @@ def test_the_documented_grids_resolve(grid_dir):
             assert all(not cell.config.get("label") for cell in cells)
 
 
+def test_a_grid_name_with_a_path_is_refused(grid_dir, capsys):
+    # the name makes the sweep's and Tune's folders: `../../elsewhere` would put them outside --out
+    path = grid_dir.dir / "escape.yml"
+    path.write_text(yaml.safe_dump({"base": "base.yml", "name": "../../elsewhere", "axes": {"mixing": ["road"]}}))
+    path = str(path)
+    assert main(["sweep", path, "--out", str(grid_dir.dir / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "'name' '../../elsewhere' must be a plain folder name" in err and not (grid_dir.dir / "out").exists()
+
+
 def test_ray_is_imported_only_to_run_a_sweep(grid_dir):
     import subprocess
     import sys

@@ -52,6 +52,7 @@ __all__ = [
     "CHECKPOINT_PREFIX",
     "CheckpointError",
     "EnvStepError",
+    "EnvStepGuard",
     "ResumableEnv",
     "checkpoint_name",
     "checkpoint_size_estimate",
@@ -116,7 +117,22 @@ def _env_generators(env: gym.Env) -> dict[str, Any]:
     return found
 
 
-class ResumableEnv(gym.Wrapper):
+class EnvStepGuard(gym.Wrapper):
+    """
+    Turn an exception of the wrapped environment's ``step`` into an :class:`EnvStepError` (the original is its
+    ``__cause__``), so that a run can tell a broken environment from its own errors.
+
+    :param env: the environment
+    """
+
+    def step(self, action):
+        try:
+            return self.env.step(action)
+        except Exception as error:
+            raise EnvStepError(f"the environment's step() raised {type(error).__name__}: {error}") from error
+
+
+class ResumableEnv(EnvStepGuard):
     """
     Record what an environment's state is made of, so that a checkpoint can rebuild it: the random generators
     before the last ``reset`` (its own and those of the environments it holds), the ``seed`` and ``options`` of
@@ -148,10 +164,10 @@ class ResumableEnv(gym.Wrapper):
 
     def step(self, action):
         try:
-            result = self.env.step(action)
-        except Exception as error:
+            result = super().step(action)
+        except EnvStepError:
             self._broken = True
-            raise EnvStepError(f"the environment's step() raised {type(error).__name__}: {error}") from error
+            raise
         self._actions.append(np.array(action, copy=True))
         return result
 
@@ -486,6 +502,12 @@ def read_manifest(path: str) -> dict[str, Any]:
     if manifest.get("version") != CHECKPOINT_VERSION:
         raise CheckpointError(
             f"{path} was written in checkpoint format {manifest.get('version')}; this version reads {CHECKPOINT_VERSION}."
+        )
+    missing = [name for name in ("model.pt", "state.pkl") if not os.path.isfile(os.path.join(path, name))]
+    if missing:  # written whole or not at all, so something removed them since
+        raise CheckpointError(
+            f"The checkpoint {path} is damaged: it lacks {', '.join(missing)}. Remove that checkpoint folder to resume "
+            "from an earlier one (or from the start when there is none)."
         )
     return manifest
 

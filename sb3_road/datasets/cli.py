@@ -2,6 +2,7 @@
 
 import argparse
 import os
+import re
 import sys
 
 DEFAULT_DATA_DIR = os.path.join("..", "shared", "data", "hand_dapg")
@@ -40,6 +41,11 @@ def add_collect_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
 
 
+#: A Minari id as ``collect`` writes one: path components that start with a letter, digit or '_' (so no ``..``, no
+#: absolute path, no space), and a version.
+DATASET_ID = re.compile(r"(?:[A-Za-z0-9_][A-Za-z0-9_.-]*/)*[A-Za-z0-9_][A-Za-z0-9_.-]*-v[0-9]+")
+
+
 def collect(
     task: str,
     steps: int | None = None,
@@ -70,7 +76,14 @@ def collect(
     steps = spec.default_steps if steps is None else steps
     if steps < 1:
         raise ValueError(f"--steps must be at least 1, got {steps}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"--seed must be a non-negative integer, got {seed!r}")
     dataset_id = dataset_id or spec.default_dataset_id
+    if not isinstance(dataset_id, str) or not DATASET_ID.fullmatch(dataset_id):  # before anything is written
+        raise ValueError(
+            f"--dataset-id {dataset_id!r} is not a Minari id: write it as NAMESPACE/NAME-vN (e.g. sb3_road/my-door-v0), "
+            "with letters, digits, '_', '-' and '.' only, and a version"
+        )
     if dataset_exists(dataset_id) and not overwrite:
         raise ValueError(f"Dataset {dataset_id} already exists in the local Minari store; pass --overwrite to replace it")
     if spec.needs_data:
