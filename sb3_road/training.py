@@ -357,9 +357,16 @@ def check_out_dir(out: str) -> None:
     :param out: the run folder to write
     :raises ValueError: when it exists and is not empty
     """
-    if os.path.isfile(out) or (os.path.isdir(out) and os.listdir(out)):
+    if os.path.isfile(out):
+        raise ValueError(f"--out {out} is a file; choose a folder (a new or an empty one).")
+    if os.path.isdir(out) and os.listdir(out):
         hint = " (it holds a run: continue it with --resume)" if is_run_dir(out) or is_unfinished_run(out) else ""
         raise ValueError(f"--out {out} already exists and is not empty{hint}; choose another folder.")
+    parent = os.path.dirname(os.path.abspath(out))
+    while parent != os.path.dirname(parent):  # up to the root: a run inside another run's folder mixes the two
+        if is_run_dir(parent) or is_unfinished_run(parent):
+            raise ValueError(f"--out {out} is inside the run folder {parent}; choose a folder outside it.")
+        parent = os.path.dirname(parent)
 
 
 def check_resume_dir(path: str) -> None:

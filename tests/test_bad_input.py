@@ -323,3 +323,15 @@ def test_collect_refuses_an_id_that_is_not_a_minari_id_before_writing(tmp_path, 
     err = capsys.readouterr().err.strip()
     assert f"--dataset-id {dataset_id!r} is not a Minari id" in err
     assert not os.listdir(store) and sorted(os.listdir(tmp_path)) == ["store"] and os.listdir(tmp_path / "store") == ["minari"]
+
+
+def test_a_run_inside_another_run_or_at_a_file_is_refused(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(train(write_npz(tmp_path / "d.npz"), run)) == 0
+    (tmp_path / "afile").write_text("")
+    capsys.readouterr()
+    for out, message in ((run / "sub", f"is inside the run folder {run}"), (tmp_path / "afile", "is a file")):
+        assert main(train(tmp_path / "d.npz", out)) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1
+    assert not (run / "sub").exists()
