@@ -364,6 +364,8 @@ def check_out_dir(out: str) -> None:
         raise ValueError(f"--out {out} already exists and is not empty{hint}; choose another folder.")
     parent = os.path.dirname(os.path.abspath(out))
     while parent != os.path.dirname(parent):  # up to the root: a run inside another run's folder mixes the two
+        if os.path.isfile(parent):
+            raise ValueError(f"--out {out} cannot be written: {parent} is a file, not a folder.")
         if is_run_dir(parent) or is_unfinished_run(parent):
             raise ValueError(f"--out {out} is inside the run folder {parent}; choose a folder outside it.")
         parent = os.path.dirname(parent)

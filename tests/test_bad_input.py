@@ -330,7 +330,12 @@ def test_a_run_inside_another_run_or_at_a_file_is_refused(tmp_path, capsys):
     assert main(train(write_npz(tmp_path / "d.npz"), run)) == 0
     (tmp_path / "afile").write_text("")
     capsys.readouterr()
-    for out, message in ((run / "sub", f"is inside the run folder {run}"), (tmp_path / "afile", "is a file")):
+    cases = (
+        (run / "sub", f"is inside the run folder {run}"),
+        (tmp_path / "afile", "is a file"),
+        (tmp_path / "afile" / "x", "is a file"),
+    )
+    for out, message in cases:
         assert main(train(tmp_path / "d.npz", out)) == 2
         err = capsys.readouterr().err.strip()
         assert message in err and len(err.splitlines()) == 1
