@@ -148,7 +148,9 @@ def default_out(config: dict[str, Any]) -> str:
 
 
 def _set_threads(args: argparse.Namespace) -> None:
-    if args.num_threads is not None and args.num_threads > 0:
+    if args.num_threads is not None and args.num_threads < 1:
+        raise ValueError(f"--num-threads must be at least 1, got {args.num_threads}.")
+    if args.num_threads is not None:
         import torch as th
 
         th.set_num_threads(args.num_threads)

@@ -249,6 +249,8 @@ def parse_overrides(items: list[str] | None) -> dict[str, Any]:
         if "=" not in item:
             raise ValueError(f"-p expects key=value, got {item!r} (e.g. -p learning_rate=3e-4).")
         key, value = item.split("=", 1)
+        if not key.strip():
+            raise ValueError(f"-p {item!r} names no key: give key=value (e.g. -p learning_rate=3e-4).")
         overrides[key.strip()] = parse_value(value.strip())
     return overrides
 
@@ -408,7 +410,8 @@ def normalize_config(config: dict[str, Any]) -> dict[str, Any]:
         if isinstance(value, float) and value.is_integer():
             value = int(value)
         if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 0:
-            raise ValueError(f"{key!r} must be a non-negative integer, got {config[key]!r}.")
+            kind = "a positive" if key == "eval_episodes" else "a non-negative"
+            raise ValueError(f"{key!r} must be {kind} integer, got {config[key]!r}.")
         config[key] = int(value)
     if config["eval_episodes"] < 1:
         raise ValueError(f"'eval_episodes' must be at least 1, got {config['eval_episodes']}.")

@@ -166,6 +166,23 @@ def case_collect_existing(tmp_path):
     return ["collect", "pointmaze-umaze-play", "--steps", "50", "--no-progress"]
 
 
+def case_zero_threads(tmp_path):
+    return train(write_npz(tmp_path / "d.npz"), tmp_path / "run", "--num-threads", "0")
+
+
+def case_dataset_not_npz(tmp_path):
+    (tmp_path / "data.csv").write_text("")
+    return train(tmp_path / "data.csv", tmp_path / "run")
+
+
+def case_empty_key(tmp_path):
+    return train(write_npz(tmp_path / "d.npz"), tmp_path / "run", "-p", "=5")
+
+
+def case_no_eval_episodes(tmp_path):
+    return train(write_npz(tmp_path / "d.npz"), tmp_path / "run", "--eval-episodes", "-1")
+
+
 CASES = [
     ("yaml value of the wrong type", case_yaml_type, "'batch_size' must be an integer, got 'abc'"),
     ("batch_size 0", case_zero_batch, "'batch_size' must be at least 1, got 0"),
@@ -187,6 +204,10 @@ CASES = [
     ("--resume of a folder that is not a run", case_resume_not_a_run, "is not a run folder"),
     ("collect without --data-dir", case_collect_no_data_dir, "--data-dir"),
     ("collect of an existing id without --overwrite", case_collect_existing, "--overwrite"),
+    ("--num-threads 0", case_zero_threads, "--num-threads must be at least 1"),
+    ("a dataset file that is not .npz", case_dataset_not_npz, "is a file but not an .npz file"),
+    ("-p without a key", case_empty_key, "names no key"),
+    ("negative --eval-episodes", case_no_eval_episodes, "'eval_episodes' must be a positive integer"),
 ]
 
 

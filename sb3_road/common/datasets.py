@@ -250,6 +250,10 @@ class OfflineDataset:
         text = os.fspath(source)
         if text.endswith(".npz"):
             return cls.from_npz(text)
+        if not text.strip():
+            raise ValueError("'dataset' is empty: give a Minari id, a Minari folder or an .npz file.")
+        if os.path.isfile(text):  # neither a Minari id nor a folder
+            raise ValueError(f"The dataset {text!r} is a file but not an .npz file: give an .npz file, a Minari id or folder.")
         return cls.from_minari(text, download=download)
 
     # ------------------------------------------------------------------ properties
