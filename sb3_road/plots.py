@@ -312,7 +312,14 @@ def plot_curves(runs: list[Run], out: str) -> str:
     """
     rows = curve_statistics(runs)
     if not rows:
-        raise ValueError(f"No evaluations ({SCORE_KEY}) in the runs' progress.csv: nothing to plot.")
+        logged = any(np.isfinite(run.progress.get("eval/mean_reward", np.zeros(0))).any() for run in runs)
+        hint = (
+            " The runs evaluated, but without a normalized score: their dataset has no reference scores "
+            "(ref_min_score, ref_max_score), so eval/normalized_score is NaN; give the dataset its reference scores."
+            if logged
+            else ""
+        )
+        raise ValueError(f"No evaluations ({SCORE_KEY}) in the runs' progress.csv: nothing to plot.{hint}")
     tasks = sorted({row[0] for row in rows})
     figure, axes = _figure(len(tasks))
     methods = sorted({row[1] for row in rows})

@@ -272,6 +272,8 @@ def load_grid(path: str | os.PathLike) -> Grid:
     grid = Grid(path=path, name=name, base=base, imports=[str(module) for module in imports], params=dict(params))
     grid.pretraining = pretraining
     for axis, values in axes.items():
+        if values is None:
+            raise ValueError(f"{path}: axis {axis!r} has no values; give a list, e.g. {axis}: [0, 1, 2].")
         if not isinstance(values, list):
             values = [values]
         if not values:

@@ -269,6 +269,15 @@ def test_labelled_bandit_runs_count_as_bandits_in_the_aggregate(tmp_path):
     assert improvement[0][2] == pytest.approx(1.0)
 
 
+def test_runs_without_a_normalized_score_say_why(tmp_path):
+    # a dataset without reference scores: the evaluations log their mean return, and a NaN normalized score
+    run = write_run(tmp_path, "r", evals=[])
+    with open(os.path.join(run, "progress.csv"), "w") as file:
+        file.write("time/total_timesteps,eval/normalized_score,eval/mean_reward\n0,nan,-1200.5\n10,nan,-900.0\n")
+    with pytest.raises(ValueError, match="their dataset has no reference scores"):
+        plots.plot([run], str(tmp_path / "c.png"), kind="curves")
+
+
 def test_pulls(tmp_path):
     # seed 0 pulls 0.1 three times out of four, seed 1 half and half; road's arms 0.2-0.4 are never pulled: they
     # are bars of height 0, and the uniform share is over road's five arms

@@ -201,6 +201,11 @@ def test_the_documented_grids_resolve(grid_dir):
             assert all(not cell.config.get("label") for cell in cells)
 
 
+def test_an_axis_without_values_is_named(grid_dir, capsys):
+    assert main(["sweep", grid_dir({"mixing": ["road"], "seed": None}), "--out", str(grid_dir.dir / "out")]) == 2
+    assert "axis 'seed' has no values; give a list, e.g. seed: [0, 1, 2]" in capsys.readouterr().err
+
+
 def test_a_grid_name_with_a_path_is_refused(grid_dir, capsys):
     # the name makes the sweep's and Tune's folders: `../../elsewhere` would put them outside --out
     path = grid_dir.dir / "escape.yml"
