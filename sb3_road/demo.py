@@ -75,6 +75,8 @@ def run_demo(args: argparse.Namespace) -> dict[str, Any]:
         **parse_overrides(args.param),
     }
     resolve_config({**base, "dataset": "unchecked", "mixing": "road"})  # bad -p keys fail before any work
+    if args.dataset_steps < 1:
+        raise ValueError(f"--dataset-steps must be at least 1, got {args.dataset_steps}.")
     for name in DEMO_METHODS:
         check_out_dir(os.path.join(out, name))
 

@@ -166,6 +166,10 @@ def case_collect_existing(tmp_path):
     return ["collect", "pointmaze-umaze-play", "--steps", "50", "--no-progress"]
 
 
+def case_demo_dataset_steps(tmp_path):
+    return ["demo", "--out", str(tmp_path / "run"), "--dataset-steps", "-5", "--no-progress"]
+
+
 def case_zero_threads(tmp_path):
     return train(write_npz(tmp_path / "d.npz"), tmp_path / "run", "--num-threads", "0")
 
@@ -205,6 +209,7 @@ CASES = [
     ("collect without --data-dir", case_collect_no_data_dir, "--data-dir"),
     ("collect of an existing id without --overwrite", case_collect_existing, "--overwrite"),
     ("--num-threads 0", case_zero_threads, "--num-threads must be at least 1"),
+    ("demo --dataset-steps -5", case_demo_dataset_steps, "--dataset-steps must be at least 1"),
     ("a dataset file that is not .npz", case_dataset_not_npz, "is a file but not an .npz file"),
     ("-p without a key", case_empty_key, "names no key"),
     ("negative --eval-episodes", case_no_eval_episodes, "'eval_episodes' must be a positive integer"),
