@@ -223,8 +223,8 @@ class MixingStrategy(ABC):
 
         :param state: a state made by :meth:`state_dict`
         :raises ValueError: for another strategy's state, or one saved with other settings (``c``, ``bonus``,
-            ``window``, ...; a setting that either side leaves unset, such as Decreasing's ``total_timesteps`` before
-            ``learn()``, is not compared). States saved before the settings were recorded are not checked.
+            ``window``, Decreasing's ``total_timesteps``, ...). States saved before the settings were recorded are
+            not checked.
         """
         if state.get("strategy") != self.name:
             raise ValueError(
@@ -233,9 +233,7 @@ class MixingStrategy(ABC):
             )
         mine = self.settings()
         saved = state.get("settings") or {}
-        differ = sorted(
-            key for key in saved.keys() & mine.keys() if None not in (saved[key], mine[key]) and saved[key] != mine[key]
-        )
+        differ = sorted(key for key in saved.keys() & mine.keys() if saved[key] != mine[key])
         if differ:
             raise ValueError(
                 f"`state` was saved by {self.name!r} with {', '.join(f'{k}={saved[k]!r}' for k in differ)}; this one has "

@@ -178,8 +178,10 @@ def find_runs(patterns: list[str], include_unfinished: bool = False) -> list[Run
             if is_run_dir(match):
                 paths.add(os.path.normpath(match))
             elif os.path.isdir(match):
-                for root, folders, _ in os.walk(match):
-                    if is_run_dir(root):
+                for root, folders, files in os.walk(match):
+                    if "manifest.json" in files:  # a checkpoint (a run's, or a copy Tune keeps): not a run
+                        folders.clear()
+                    elif is_run_dir(root):
                         paths.add(os.path.normpath(root))
                         folders.clear()  # not into a run's own folders: its checkpoints/ hold earlier copies of it
     if not paths:
@@ -546,9 +548,11 @@ def without_exploration_parameter(spec: str) -> str:
     from sb3_road.mixing import positional_argument
 
     name, *fields = [field.strip() for field in str(spec).split(":")]
-    if fields and "=" not in fields[0] and positional_argument(name) == "c":
-        fields = fields[1:]
-    return ":".join([name, *(field for field in fields if not re.match(r"c\s*=", field))])
+    if fields and "=" not in fields[0].split()[0] and positional_argument(name) == "c":
+        fields[0] = fields[0].split(maxsplit=1)[1] if len(fields[0].split()) > 1 else ""
+    # only the c=value token goes: a sweep's label may go on after it ("road:c=0.5 cql_min_q_weight=5")
+    fields = [re.sub(r"^c\s*=\s*\S+\s*", "", field) for field in fields]
+    return ":".join([name, *(field for field in fields if field)])
 
 
 def sensitivity_statistics(runs: list[Run]) -> list[list[Any]]:
@@ -732,7 +736,11 @@ def _adaptive_methods(runs: list[Run], methods: "dict[str, Any]") -> set[str]:
     adaptive = set()
     for per_task in _group(runs).values():
         for method, group in per_task.items():
-            if method in methods and any(exploration_parameter(run.mixing_spec) is not None for run in group):
+            if (
+                method in methods
+                and method != PRETRAINING
+                and any(exploration_parameter(run.mixing_spec) is not None for run in group)
+            ):
                 adaptive.add(method)
     return adaptive
 

@@ -247,8 +247,9 @@ def load_grid(path: str | os.PathLike) -> Grid:
     base = os.path.join(os.path.dirname(os.path.abspath(path)), os.fspath(content["base"]))
     if not os.path.isfile(base):
         raise ValueError(f"{path}: the base configuration {content['base']!r} does not exist ({base}).")
-    name = str(content.get("name") or os.path.splitext(os.path.basename(path))[0])
-    if not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]*", name):  # it names folders: the sweep's and Tune's
+    # the name makes folders (the sweep's and Tune's): the file's own name made safe, or a plain name the grid gives
+    name = str(content.get("name") or re.sub(r"[^A-Za-z0-9_.-]", "_", os.path.splitext(os.path.basename(path))[0]))
+    if not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]*", name):
         raise ValueError(
             f"{path}: 'name' {name!r} must be a plain folder name (letters, digits, '_', '-', '.'; no '/' or '..'), "
             "e.g. name: study-cpu."

@@ -46,6 +46,7 @@ from sb3_road.common.checkpoints import (
     CheckpointError,
     EnvStepError,
     EnvStepGuard,
+    EvaluationEnvError,
     ResumableEnv,
     check_mixing_state,
     checkpoint_name,
@@ -186,9 +187,17 @@ class Evaluator:
                 info = local_vars["info"]
                 successes.append(info.get("is_success", info.get("success")))
 
-        returns, _ = evaluate_policy(
-            model, self.env, n_eval_episodes=self.n_episodes, deterministic=True, return_episode_rewards=True, callback=record
-        )
+        try:
+            returns, _ = evaluate_policy(
+                model,
+                self.env,
+                n_eval_episodes=self.n_episodes,
+                deterministic=True,
+                return_episode_rewards=True,
+                callback=record,
+            )
+        except EnvStepError as error:
+            raise EvaluationEnvError(f"the evaluation {str(error).removeprefix('the ')}") from error.__cause__
         returns = [float(r) for r in returns]
         known = [flag for flag in successes if flag is not None]
         success_rate = float(np.mean(known)) if known and len(known) == len(successes) else None
@@ -851,11 +860,10 @@ def _run(
         if not run_state["start_evaluated"]:
             try:
                 monitor.evaluate()  # the score after offline pre-training, at online step 0
-            except EnvStepError as error:
-                path = save()  # the pre-training is not lost
+            except EvaluationEnvError as error:
+                save()  # the pre-training is not lost (no online step is under way: a consistent point)
                 raise TrainingStopped(
-                    f"{error} in the evaluation after pre-training; a checkpoint was written to {path} before exiting. "
-                    f"Fix the environment, then continue with `sb3-road train --resume {out}`."
+                    f"{error} after pre-training. Fix the environment, then continue with `sb3-road train --resume {out}`"
                 ) from error
             run_state["start_evaluated"] = True
             if every > 0:
@@ -869,6 +877,13 @@ def _run(
             try:
                 run_callbacks = CallbackList([*callbacks, monitor, periodic])
                 model.learn(remaining, callback=run_callbacks, reset_num_timesteps=fresh, log_interval=1)
+            except EvaluationEnvError as error:
+                # raised inside a step's callbacks: SB3 has counted the step but not stored its transition yet, so
+                # no checkpoint is written here; the run goes on from its last one, which the handler below names
+                raise TrainingStopped(
+                    f"{error} at online step {model.num_timesteps}. Fix the environment, then continue with "
+                    f"`sb3-road train --resume {out}`"
+                ) from error
             except EnvStepError as error:
                 path = save()
                 raise TrainingStopped(
@@ -876,7 +891,7 @@ def _run(
                     f"Fix the environment, then continue with `sb3-road train --resume {out}`."
                 ) from error
     except TrainingStopped as error:
-        if not isinstance(error.__cause__, EnvStepError):
+        if not isinstance(error.__cause__, EnvStepError) or isinstance(error.__cause__, EvaluationEnvError):
             last = latest_checkpoint(checkpoints)
             kept = f"the last good checkpoint is {last}" if last else "no checkpoint was written yet"
             error.args = (f"{error}; the run stopped and {kept}.",)

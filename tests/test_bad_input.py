@@ -300,7 +300,7 @@ def test_an_evaluation_environment_that_breaks_stops_the_run_with_a_checkpoint(t
     code = main(train(write_npz(tmp_path / "d.npz"), out, "-p", "env_kwargs={max_steps: many}"))
     err = capsys.readouterr().err.strip()
     assert code == 3 and len(err.splitlines()) == 1
-    assert "step() raised TypeError" in err and "in the evaluation after pre-training" in err
+    assert "the evaluation environment's step() raised TypeError" in err and "after pre-training" in err
     assert f"sb3-road train --resume {out}" in err and os.listdir(out / "checkpoints")
 
 

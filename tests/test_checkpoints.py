@@ -233,3 +233,46 @@ def test_a_run_goes_on_from_a_copied_checkpoint_alone(tmp_path, dataset_path, mi
         assert rows[0] == rows[1], name
     with pytest.raises(CheckpointError, match="not a complete checkpoint"):
         restore_run_folder(str(tmp_path), str(tmp_path / "other"))
+
+
+class _FlakyPointEnv(PointEnv):
+    """PointEnv whose step() raises once the test marks the instance broken (it marks the evaluation's copy)."""
+
+    instances: list["_FlakyPointEnv"] = []
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.broken = False
+        _FlakyPointEnv.instances.append(self)
+
+    def step(self, action):
+        if self.broken:
+            raise RuntimeError("the simulator lost its connection")
+        return super().step(action)
+
+
+def test_an_evaluation_env_that_breaks_online_stops_without_a_checkpoint_of_that_step(tmp_path, dataset_path):
+    # the evaluation runs inside a step's callbacks, when SB3 has counted the step but not stored its transition:
+    # a checkpoint there would be of a step without its transition, so the run stops on its last checkpoint, and
+    # --resume evaluates that step again
+    from sb3_road.common.guards import TrainingStopped
+    from sb3_road.training import train_run
+
+    env_id = "test/FlakyPoint-v0"
+    if env_id not in gym.envs.registry:
+        gym.register(env_id, entry_point=_FlakyPointEnv)
+    _FlakyPointEnv.instances = []
+
+    def break_the_evaluation_env(step, score, ratio):
+        if step == 0:  # the training env is the first copy made, the evaluation's the second
+            _FlakyPointEnv.instances[1].broken = True
+
+    out = tmp_path / "run"
+    config = tiny_run_config(dataset_path, env=env_id, online_steps=40, eval_every=20, checkpoint_every=20)
+    with pytest.raises(TrainingStopped, match=r"the evaluation environment's step\(\) raised RuntimeError") as stopped:
+        train_run(config, out=str(out), progress_bar=False, on_evaluation=break_the_evaluation_env)
+    message = str(stopped.value)
+    assert "at online step 20" in message and "the last good checkpoint is" in message and "--resume" in message
+    assert os.listdir(out / "checkpoints") == [checkpoint_name(10, 0)]  # the end of pre-training, nothing later
+    result = train_run(resume=str(out), progress_bar=False)  # a healthy environment again
+    assert [step for step, *_ in result.evaluations] == [0, 20, 40]

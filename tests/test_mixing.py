@@ -301,7 +301,7 @@ def test_load_state_of_another_strategy_fails():
         UCB(arms=ARMS3).load_state_dict(state)
 
 
-def test_load_state_with_other_settings_fails_and_an_unset_one_is_not_compared():
+def test_load_state_with_other_settings_fails():
     # a window of 50 continued as one of 7 would keep 50 rounds in its window; c and the bonus change every index
     saved = SlidingWindowUCB(window=50, seed=0)
     for _ in range(60):
@@ -313,13 +313,15 @@ def test_load_state_with_other_settings_fails_and_an_unset_one_is_not_compared()
     with pytest.raises(ValueError, match=r"with bonus='ucb1', c=1.0; this one has bonus='paper', c=2.0"):
         UCB(bonus="paper", c=2).load_state_dict({**state, "strategy": "ucb"})
     SlidingWindowUCB(window=50, seed=3).load_state_dict(state)  # the same settings, another seed: fine
-    # Decreasing learns its total_timesteps at learn(): unset on one side, so not compared
+    # Decreasing with a fixed total_timesteps is another schedule than one that reads the run's
     schedule = Decreasing(total_timesteps=1000)
     schedule.choose(TrainingProgress(0, 1000))
     schedule.update(0.5)
-    Decreasing().load_state_dict(schedule.state_dict())
+    Decreasing(total_timesteps=1000).load_state_dict(schedule.state_dict())
+    with pytest.raises(ValueError, match="total_timesteps=1000; this one has total_timesteps=None"):
+        Decreasing().load_state_dict(schedule.state_dict())
     with pytest.raises(ValueError, match=r"floor=0.1; this one has floor=0.2"):
-        Decreasing(floor=0.2).load_state_dict(schedule.state_dict())
+        Decreasing(floor=0.2, total_timesteps=1000).load_state_dict(schedule.state_dict())
     # a state saved before the settings were recorded loads as it did
     old = {key: value for key, value in UCB(seed=0).state_dict().items() if key != "settings"}
     UCB(c=2).load_state_dict(old)

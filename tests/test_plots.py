@@ -128,7 +128,9 @@ def test_sensitivity(tmp_path):
     "spec,strategy",
     [("road", "road"), ("road:0.5", "road"), ("road:c=2", "road"), ("road:bonus=ucb1:c=0.1", "road:bonus=ucb1"),
      ("road:c=0.1:bonus=ucb1", "road:bonus=ucb1"), ("ucb:2:bonus=ucb1", "ucb:bonus=ucb1"),
-     ("discounted-ucb:0.9:c=2", "discounted-ucb:0.9")],
+     ("discounted-ucb:0.9:c=2", "discounted-ucb:0.9"),
+     ("road:c=0.5 cql_min_q_weight=5", "road:cql_min_q_weight=5"),  # a sweep's label: the extra axis stays
+     ("road:bonus=paper:c=2 cql_min_q_weight=1", "road:bonus=paper:cql_min_q_weight=1")],
 )  # fmt: skip
 def test_the_sensitivity_lines_are_the_specs_without_c(spec, strategy):
     assert plots.without_exploration_parameter(spec) == strategy
@@ -227,6 +229,12 @@ def test_a_folder_search_stops_at_each_run_and_a_pretraining_is_its_own_method(t
         config = yaml.safe_load(file)
     with open(os.path.join(pretraining, "config.yml"), "w") as file:
         yaml.safe_dump({**config, "online_steps": 0}, file)
+    # the copies Tune keeps of a trial's checkpoints (a manifest.json beside config.yml and progress.csv)
+    tune_copy = tmp_path / "tune" / "exp" / "trial_0" / "checkpoint_000000" / "ckpt-100"
+    tune_copy.mkdir(parents=True)
+    for name in ("config.yml", "progress.csv"):
+        (tune_copy / name).write_text(open(os.path.join(copy, name)).read())
+    (tune_copy / "manifest.json").write_text("{}")
     runs = plots.find_runs([str(tmp_path)])
     found = [os.path.relpath(r.path, tmp_path) for r in runs]
     assert found == [os.path.join("finetune", "road_s0"), os.path.join("pretrain", "s0")]

@@ -303,6 +303,10 @@ def test_exact_ties_go_to_the_other_metric_and_a_nan_never_wins(summarize):
     lines = {line.split(" | ")[0]: line for line in summarize.tables(rows).splitlines() if line.startswith("| ")}
     assert lines["| fixed:0.0"].endswith("| **best fixed** | **best fixed** |")  # the tie goes to its AUC of 0.9
     assert lines["| fixed:0.2"].endswith("|  |  |")  # its NaN areas do not make it the best by AUC
+    # no fixed ratio with an area at all: none is best by AUC (the first one was marked before)
+    rows = [{**row, "auc": math.nan} for row in rows]
+    lines = {line.split(" | ")[0]: line for line in summarize.tables(rows).splitlines() if line.startswith("| ")}
+    assert lines["| fixed:0.0"].endswith("| **best fixed** |  |") and lines["| fixed:0.1"].endswith("|  |  |")
 
 
 def test_a_run_with_a_running_marker_is_not_summarized(summarize, tmp_path):

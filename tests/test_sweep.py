@@ -206,6 +206,11 @@ def test_an_axis_without_values_is_named(grid_dir, capsys):
     assert "axis 'seed' has no values; give a list, e.g. seed: [0, 1, 2]" in capsys.readouterr().err
 
 
+def test_a_grid_file_name_that_is_no_folder_name_is_made_one(grid_dir):
+    path = grid_dir({"mixing": ["road"]}, name="my grid+c.yml")
+    assert load_grid(path).name == "my_grid_c"
+
+
 def test_a_grid_name_with_a_path_is_refused(grid_dir, capsys):
     # the name makes the sweep's and Tune's folders: `../../elsewhere` would put them outside --out
     path = grid_dir.dir / "escape.yml"

@@ -234,6 +234,8 @@ def _marks(cell: list[dict], methods: list[str], seeds: dict[str, set], key: str
         shared = set.intersection(*(seeds[m] for m in fixed)) or set.union(*(seeds[m] for m in fixed))
         rank = {m: (_rankable(_on(cell, m, shared, key)[0]), _rankable(_on(cell, m, shared, tie)[0])) for m in fixed}
         best = max(fixed, key=rank.__getitem__)
+        if rank[best][0] == -math.inf:
+            continue  # no fixed ratio has a value of this metric: none is best, and nothing is judged against one
         marks[best] = "**best fixed**" if not family else f"**best {family}fixed**"
         for method in methods:
             if _family(method) != family or not method[len(family) :].startswith(BANDITS):

@@ -53,6 +53,7 @@ __all__ = [
     "CheckpointError",
     "EnvStepError",
     "EnvStepGuard",
+    "EvaluationEnvError",
     "ResumableEnv",
     "checkpoint_name",
     "checkpoint_size_estimate",
@@ -115,6 +116,10 @@ def _env_generators(env: gym.Env) -> dict[str, Any]:
     seen: set[int] = set()
     visit(env.unwrapped, "env", 0)
     return found
+
+
+class EvaluationEnvError(EnvStepError):
+    """An evaluation environment's ``step`` raised (an :class:`EnvStepError` of the evaluation, not of training)."""
 
 
 class EnvStepGuard(gym.Wrapper):
