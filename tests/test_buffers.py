@@ -341,3 +341,36 @@ def test_online_sparse_failure_rule(point_dataset):
     assert off.failure_reward is None
     _episode(off, [0.5, 0.5], last="timeout")
     np.testing.assert_allclose(off.mc_returns[:2, 0], [0.5 + 0.9 * 0.5, 0.5], rtol=1e-6)
+
+
+def test_a_buffer_without_its_dataset_says_so_even_for_online_only_batches():
+    from sb3_road.common.datasets import MissingDataset
+
+    with pytest.warns(UserWarning, match="was not saved with it"):
+        buffer = MixedReplayBuffer(10, OBS, ACT, device="cpu", dataset=MissingDataset("a lost file"), offline_fraction=0.0)
+    buffer.add(np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 2)), np.zeros(1), np.zeros(1), [{}])
+    with pytest.raises(ValueError, match=r"has no offline data .* call model.replay_buffer.set_dataset\(dataset\) first"):
+        buffer.sample(4)
+
+
+def test_gamma_one_with_a_rule_that_sums_forever_is_refused(point_dataset):
+    # PointEnv's data is 0/1: failure_reward="auto" applies the all-failure rule, failure / (1 - gamma)
+    with pytest.raises(ValueError, match="needs gamma < 1"):
+        _buffer(point_dataset, gamma=1.0)
+    _buffer(point_dataset, gamma=1.0, failure_reward=None)  # plain sums: fine
+
+
+def test_a_pickled_buffer_takes_the_device_it_is_given_after_loading(tmp_path):
+    # SB3's load_replay_buffer sets the device after unpickling: a buffer saved on a GPU loads on a CPU machine,
+    # and gathers its batches where it is then
+    import pickle
+
+    path = str(tmp_path / "point.npz")
+    make_point_dataset(n_episodes=4).to_npz(path)
+    buffer = _buffer(path, offline_fraction=0.5)
+    buffer.device = th.device("cuda")  # as saved on a GPU machine: unpickling must not touch CUDA
+    loaded = pickle.loads(pickle.dumps(buffer))
+    loaded.device = th.device("cpu")
+    loaded.add(np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 2)), np.zeros(1), np.zeros(1), [{}])
+    batch = loaded.sample(8)
+    assert batch.observations.device.type == "cpu" and loaded._offline_on_device is None

@@ -161,6 +161,9 @@ class BalancedReplayBuffer(MixedReplayBuffer):
     #: the sampling state that a checkpoint keeps besides the online rows (sb3_road.common.checkpoints)
     checkpoint_attributes = ("tree", "_unscored", "_n_unscored", "_sampled", "last_offline_fraction")
 
+    #: the priority tree lives on the host, and so are the batches gathered: no copy of the dataset on the device
+    gathers_on_accelerator = False
+
     def __init__(
         self,
         buffer_size: int,

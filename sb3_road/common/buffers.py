@@ -89,6 +89,9 @@ class MixedReplayBuffer(ReplayBuffer):
     :param timeout_bootstrap: bootstrap the return of a time-limited episode with its last reward
     """
 
+    #: draw batches from a copy of the offline data on the accelerator (False: gather them on the host)
+    gathers_on_accelerator = True
+
     def __init__(
         self,
         buffer_size: int,
@@ -158,6 +161,7 @@ class MixedReplayBuffer(ReplayBuffer):
             self.failure_reward = None
             self._offline = {}
             self._offline_on_device: dict[str, th.Tensor] | None = None
+            self._offline_device = None
             return
         self.set_dataset(OfflineDataset.load(dataset))
 
@@ -192,8 +196,19 @@ class MixedReplayBuffer(ReplayBuffer):
         }
         # the dataset's own arrays (no copy, except rescaled actions): the offline data is held once on the host
         self._offline: dict[str, np.ndarray] = {key: np.ascontiguousarray(value) for key, value in tensors.items()}
-        # and once more on an accelerator, where batches are then drawn (see _gather_on_device)
-        self._offline_on_device = None if self.device.type == "cpu" else self._offline_tensors(self.device)
+        # and once more on an accelerator, where batches are then drawn (see _gather_on_device): made at the first
+        # batch, on the device the buffer has then (SB3's load_replay_buffer sets it after unpickling)
+        self._offline_on_device = None
+        self._offline_device: th.device | None = None
+
+    def _place_offline_copy(self) -> None:
+        """Keep the offline copy on the buffer's accelerator (made once; made again if the buffer moved), none on a CPU."""
+        if self._offline_device == self.device:
+            return
+        if self.device.type != "cpu" and self._offline and self.gathers_on_accelerator:
+            self._offline_on_device, self._offline_device = self._offline_tensors(self.device), self.device
+        elif self._offline_device is not None:  # moved to the CPU: the accelerator's copy goes
+            self._offline_on_device, self._offline_device = None, None
 
     def _offline_tensors(self, device: th.device) -> dict[str, th.Tensor]:
         """The offline arrays as tensors on ``device``."""
@@ -290,12 +305,13 @@ class MixedReplayBuffer(ReplayBuffer):
         :return: the batch, offline rows first
         """
         n_offline, online_rows, online_envs = self._batch_split(batch_size)
-        if n_offline > 0 and not self._offline:
+        if not self._offline:
             raise ValueError(
-                "The buffer has no offline data (its dataset was not saved with the model) but the batch needs "
-                f"{n_offline} offline rows: call model.replay_buffer.set_dataset(dataset) or set offline_fraction=0."
+                "The buffer has no offline data (its dataset was not saved with the model), and it draws every batch, "
+                "online rows too, against the dataset's fields: call model.replay_buffer.set_dataset(dataset) first."
             )
         flat = None if online_rows is None else online_rows * self.n_envs + online_envs
+        self._place_offline_copy()
         # each field is gathered straight into one array: offline rows [:n_offline], online rows after them
         if self._offline_on_device is not None and env is None:
             fields = self._gather_on_device(batch_size, n_offline, flat)
@@ -396,6 +412,7 @@ class MixedReplayBuffer(ReplayBuffer):
         # the dataset pickles as a reference to its source; the tensors are rebuilt from it
         state.pop("_offline", None)
         state.pop("_offline_on_device", None)
+        state.pop("_offline_device", None)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:

@@ -28,6 +28,11 @@ def discounted_returns_to_go(
     :param timeout_bootstrap: bootstrap a time-limited episode's tail with its last reward
     :return: returns-to-go, float32 array of shape (T,)
     """
+    if gamma >= 1.0 and (failure_reward is not None or (timeout_bootstrap and not terminated)):
+        raise ValueError(
+            f"gamma={gamma}: the all-failure rule (failure_reward) and timeout_bootstrap sum a reward forever, which "
+            "needs gamma < 1; use gamma < 1, or failure_reward=None and timeout_bootstrap=False."
+        )
     # compared in float32, as the authors' code does: float32 rewards scaled and biased (bias -0.1) are not equal to
     # the float64 failure reward, and the rule would never fire
     if (
