@@ -147,17 +147,22 @@ def test_update_every_steps():
     assert [r for _, _, r in callback.history] == pytest.approx([returns[0], np.mean(returns[1:3]), returns[3]])
 
 
-def test_several_envs():
-    model = SAC(
+def vec_model(n_envs: int) -> SAC:
+    """SAC on ``n_envs`` short Pendulums with a MixedReplayBuffer; it trains once every env has ended an episode."""
+    return SAC(
         "MlpPolicy",
-        make_vec_env(short_pendulum, n_envs=2),
+        make_vec_env(short_pendulum, n_envs=n_envs),
         replay_buffer_class=MixedReplayBuffer,
         replay_buffer_kwargs=dict(dataset=random_dataset()),
-        learning_starts=2 * EPISODE,
+        learning_starts=n_envs * EPISODE,
         batch_size=32,
         policy_kwargs=dict(net_arch=[32, 32]),
         seed=0,
     )
+
+
+def test_several_envs():
+    model = vec_model(n_envs=2)
     callback = ROADCallback(seed=0, update_every_episodes=2)
     model.learn(6 * EPISODE, callback=callback)
     # both envs end their episodes at the same step: one update per pair, over 2 env steps per step
@@ -170,16 +175,7 @@ def test_several_envs():
 def test_step_intervals_keep_to_their_grid_with_several_envs():
     # 4 envs add 4 steps a step: intervals of 10 steps end at the first step at or past 10, 20, 30, ... (12, 20,
     # 32, 40), not 12 steps after the last end each time (12, 24, 36, 48)
-    model = SAC(
-        "MlpPolicy",
-        make_vec_env(short_pendulum, n_envs=4),
-        replay_buffer_class=MixedReplayBuffer,
-        replay_buffer_kwargs=dict(dataset=random_dataset()),
-        learning_starts=4 * EPISODE,
-        batch_size=32,
-        policy_kwargs=dict(net_arch=[32, 32]),
-        seed=0,
-    )
+    model = vec_model(n_envs=4)
     callback = MixingCallback(UCB(seed=0), update_every_steps=10)
     model.learn(4 * EPISODE * 2, callback=callback)  # episodes end at env steps 80 and 160 (all 4 envs at once)
     assert [step for step, _, _ in callback.history] == [80, 160]  # the intervals with a finished episode
