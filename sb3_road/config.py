@@ -15,6 +15,7 @@ import importlib
 import inspect
 import math
 import os
+import re
 import warnings
 from dataclasses import dataclass, field
 from typing import Any
@@ -33,6 +34,8 @@ ALGORITHMS: dict[str, tuple[str, str]] = {
 
 #: Algorithms that pre-train offline inside ``learn()`` (their constructor takes ``offline_steps``).
 OFFLINE_ALGORITHMS = ("calql", "cql")
+# a top-level key of an rl-zoo3 file: a Gymnasium id (``Name-vN``, maybe with a namespace) or ``default``
+ENTRY_KEY = re.compile(r"^(?:[\w.-]+/)?[\w.:-]+-v\d+$|^default$")
 
 #: Run keys (everything that is not a constructor argument of the algorithm) and their defaults.
 RUN_DEFAULTS: dict[str, Any] = {
@@ -335,7 +338,21 @@ def load_config_file(path: str | os.PathLike, env_id: str | None = None) -> dict
                 f"it has: {', '.join(map(str, entries))}."
             )
         return config
+    entries = _environment_entries(content)
+    if entries:
+        flat = [str(k) for k in content if k not in entries]
+        raise ValueError(
+            f"Config file {path!r} mixes rl-zoo3's layout (entries per environment: {', '.join(entries)}) with top-level "
+            f"run keys ({', '.join(flat)}); move those keys into each environment's entry, or drop the entries for a "
+            "flat configuration."
+        )
     return dict(content)
+
+
+def _environment_entries(content: dict[str, Any]) -> list[str]:
+    """:return: the top-level keys of a configuration that look like rl-zoo3 entries (a Gymnasium id or ``default``
+    holding a mapping)"""
+    return [str(k) for k, v in content.items() if isinstance(v, dict) and ENTRY_KEY.match(str(k))]
 
 
 def _is_zoo_layout(content: dict[str, Any]) -> bool:
@@ -445,6 +462,12 @@ def normalize_config(config: dict[str, Any]) -> dict[str, Any]:
     max_q = config["max_q"]
     if max_q is not None and (isinstance(max_q, bool) or not isinstance(max_q, (int, float)) or not 0 < max_q < math.inf):
         raise ValueError(f"'max_q' must be a positive number (or null for no bound), got {max_q!r}.")
+    for key in ("label", "task"):  # names in plots and sweeps: a number given with -p key=1 is taken as its text
+        value = config[key]
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            config[key] = str(value)
+        elif value is not None and not (isinstance(value, str) and value.strip()):
+            raise ValueError(f"{key!r} must be a name (a non-empty string), got {value!r}; e.g. {key}: my-{key}.")
     if config["env"] is None:
         raise ValueError("No environment given: set 'env' in the config or pass --env ID.")
     return config

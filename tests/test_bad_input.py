@@ -187,6 +187,19 @@ def case_no_eval_episodes(tmp_path):
     return train(write_npz(tmp_path / "d.npz"), tmp_path / "run", "--eval-episodes", "-1")
 
 
+def case_label_not_a_name(tmp_path):
+    return train(write_npz(tmp_path / "d.npz"), tmp_path / "run", "-p", "label=[a]")
+
+
+def case_mixed_config_layout(tmp_path):
+    (tmp_path / "c.yml").write_text(f"algo: calql\n{POINT_ENV_ID}: {{offline_steps: 10}}\n")
+    return ["train", str(tmp_path / "c.yml"), "--env", POINT_ENV_ID, "--out", str(tmp_path / "run"), "--no-progress"]
+
+
+def case_two_envs(tmp_path):
+    return train(write_npz(tmp_path / "d.npz"), tmp_path / "run", "-p", "env=Pendulum-v1")
+
+
 CASES = [
     ("yaml value of the wrong type", case_yaml_type, "'batch_size' must be an integer, got 'abc'"),
     ("batch_size 0", case_zero_batch, "'batch_size' must be at least 1, got 0"),
@@ -213,6 +226,9 @@ CASES = [
     ("a dataset file that is not .npz", case_dataset_not_npz, "is a file but not an .npz file"),
     ("-p without a key", case_empty_key, "names no key"),
     ("negative --eval-episodes", case_no_eval_episodes, "'eval_episodes' must be a positive integer"),
+    ("-p label=[a]", case_label_not_a_name, "'label' must be a name (a non-empty string), got ['a']"),
+    ("config file of both layouts", case_mixed_config_layout, "mixes rl-zoo3's layout"),
+    ("--env and -p env= that differ", case_two_envs, "name two environments; keep one"),
 ]
 
 

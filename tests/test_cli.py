@@ -94,6 +94,8 @@ def test_train_from_an_rl_zoo3_file(tmp_path, npz_dataset, capsys):
     - sb3_road.zoo.MixingSpecCallback:
         spec: road
         update_every_steps: 20
+Pendulum-v1:
+  n_timesteps: 100000
 """)
     out = tmp_path / "run"
     argv = ["train", str(zoo_file), "--env", ENV_ID, "--mixing", "fixed:0.2", "--eval-every", "20", "--eval-episodes", "1"]
@@ -105,6 +107,11 @@ def test_train_from_an_rl_zoo3_file(tmp_path, npz_dataset, capsys):
     assert [step for step, _ in evaluations(read_progress(out))] == [0, 20, 40]
     with open(out / "mixing_history.csv", newline="") as file:
         assert [float(r["m"]) for r in csv.DictReader(file)] == [0.2, 0.2]
+    # -p env=ID picks the entry as --env ID does
+    argv = ["train", str(zoo_file), "-p", f"env={ENV_ID}", "--online-steps", "20", "--eval-episodes", "1", "--no-progress"]
+    assert main([*argv, "--out", str(tmp_path / "run-p")]) == 0
+    config = yaml.safe_load((tmp_path / "run-p" / "config.yml").read_text())
+    assert (config["env"], config["offline_steps"], config["online_steps"]) == (ENV_ID, 10, 20)
 
 
 def test_resume_continues_the_run(tmp_path, npz_dataset, capsys):

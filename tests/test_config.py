@@ -153,12 +153,19 @@ def test_overrides_and_values():
         (dict(device="tpu"), "device must be cpu, cuda or auto"),
         (dict(verbose=1), "set by the run itself"),
         (dict(env=None), "No environment given"),
+        (dict(label=["a"]), r"'label' must be a name \(a non-empty string\), got \['a'\]"),
+        (dict(task=""), r"'task' must be a name"),
     ],
 )
 def test_bad_keys(change, message):
     config = tiny("unused.npz", **change)
     with pytest.raises(ValueError, match=message):
         resolve_config(config)
+
+
+def test_a_number_as_label_or_task_is_its_text():
+    config = resolve_config(tiny("unused.npz"), parse_overrides(["label=1", "task=0.5"]))
+    assert (config["label"], config["task"]) == ("1", "0.5")
 
 
 def test_offline_steps_need_an_offline_algorithm():
@@ -192,6 +199,12 @@ def test_bad_build_inputs(tmp_path, npz_dataset):
         load_config_file(str(zoo), "C-v0")
     with pytest.raises(ValueError, match="pick one with --env"):
         load_config_file(str(zoo))
+    mixed = tmp_path / "mixed.yml"
+    mixed.write_text("algo: calql\nA-v0: {policy: MlpPolicy}\n")
+    with pytest.raises(
+        ValueError, match=r"mixes rl-zoo3's layout \(entries per environment: A-v0\) with top-level run keys \(algo\)"
+    ):
+        load_config_file(str(mixed), "A-v0")
 
 
 @pytest.mark.parametrize("algo", ["calql", "cql"])
