@@ -647,8 +647,14 @@ def run_sweep(
     grid = load_grid(grid_path)
     cells = check_cells(grid)
     pretrainings, pretraining_of = shared_pretrainings(grid, cells) if grid.pretraining == "shared" else ([], {})
-    if cpus_per_trial <= 0 or gpus_per_trial < 0 or num_threads < 1 or max_failures < 0:
-        raise ValueError("--cpus-per-trial must be > 0, --gpus-per-trial >= 0, --num-threads >= 1, max_failures >= 0.")
+    for bad, message in (
+        (not cpus_per_trial > 0, f"--cpus-per-trial must be > 0, got {cpus_per_trial!r}"),
+        (not gpus_per_trial >= 0, f"--gpus-per-trial must be >= 0, got {gpus_per_trial!r}"),
+        (not num_threads >= 1, f"--num-threads must be at least 1, got {num_threads!r}"),
+        (not max_failures >= 0, f"--max-failures must be >= 0, got {max_failures!r}"),
+    ):
+        if bad:
+            raise ValueError(message + ".")
     out = os.path.abspath(out or os.path.join("runs", "sweeps", grid.name))
     storage = os.path.join(out, "tune")
     phases = [(f"{grid.name}-pretraining", "pretrain", pretrainings)] if pretrainings else []

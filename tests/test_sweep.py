@@ -206,6 +206,22 @@ def test_an_axis_without_values_is_named(grid_dir, capsys):
     assert "axis 'seed' has no values; give a list, e.g. seed: [0, 1, 2]" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+    "option, value, message",
+    [
+        ("--cpus-per-trial", "0", "--cpus-per-trial must be > 0, got 0.0."),
+        ("--gpus-per-trial", "-1", "--gpus-per-trial must be >= 0, got -1.0."),
+        ("--num-threads", "0", "--num-threads must be at least 1, got 0."),
+        ("--max-failures", "-1", "--max-failures must be >= 0, got -1."),
+    ],
+)
+def test_each_bad_resource_option_is_named(grid_dir, capsys, option, value, message):
+    out = grid_dir.dir / "out"
+    assert main(["sweep", grid_dir({"mixing": ["road"]}), option, value, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.endswith(message) and len(err.splitlines()) == 1 and not out.exists()
+
+
 def test_a_grid_file_name_that_is_no_folder_name_is_made_one(grid_dir):
     path = grid_dir({"mixing": ["road"]}, name="my grid+c.yml")
     assert load_grid(path).name == "my_grid_c"
