@@ -195,6 +195,43 @@ def test_no_workers_is_refused_before_anything_runs(run_study, tmp_path, capsys)
     assert not os.path.exists(tmp_path / "grid")
 
 
+FAKE_CLI = """
+import os
+import sys
+
+
+def main():
+    out = sys.argv[sys.argv.index("--out") + 1]
+    os.makedirs(out, exist_ok=True)
+    for name in ("config.yml", "progress.csv", "model.zip"):
+        open(os.path.join(out, name), "w").close()
+    with open(os.path.join(out, "summary.yml"), "w") as file:
+        file.write(f"library: {os.path.abspath(__file__)}\\n")
+    return 0
+"""
+
+
+def test_library_runs_the_training_processes_on_that_checkout(run_study, tmp_path, capsys):
+    # a block keeps the library it began with: its runs get a frozen checkout's package, the harness runs on main's
+    library = tmp_path / "frozen"
+    (library / "sb3_road").mkdir(parents=True)
+    (library / "sb3_road" / "__init__.py").write_text("")
+    (library / "sb3_road" / "cli.py").write_text(FAKE_CLI)
+    out = tmp_path / "grid"
+    filters = ["--tasks", "pointmaze-medium-diverse", "--backbones", "calql", "--methods", "fixed:0.3", "--seeds", "0"]
+    assert run_study.main(["--out", str(out), "--library", str(library), "--dry-run", *filters]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 2 and all(line.startswith(f"PYTHONPATH={library} sb3-road train ") for line in lines)
+    assert run_study.main(["--out", str(out), "--library", str(library), "--workers", "2", *filters]) == 0
+    summaries = [os.path.join(d, "summary.yml") for d, _, files in os.walk(out) if "summary.yml" in files]
+    assert len(summaries) == 2  # the pre-training, then the fine-tuning that waited for it
+    for path in summaries:
+        with open(path) as file:
+            assert yaml.safe_load(file) == {"library": str(library / "sb3_road" / "cli.py")}
+    with pytest.raises(SystemExit, match="no sb3_road package there"):
+        run_study.main(["--out", str(out), "--library", str(tmp_path), "--dry-run", *filters])
+
+
 def test_summary_reads_each_runs_folder_with_its_own_pretraining(summarize, tmp_path):
     # two sessions pre-trained the same task, backbone and seed; each fine-tuning run is set against its own
     # folder's pre-training, whatever path its config.yml recorded (the folders may have moved)

@@ -13,9 +13,12 @@ the protocol over all seeds before the next (the main block's five seeds before 
     python benchmarks/study/run_study.py --out runs/study --tasks door-cloned --methods road fixed:0.3 --seeds 0 1
     python benchmarks/study/run_study.py --out runs/study --tasks door-cloned --order block   # main block first
     python benchmarks/study/run_study.py --out runs/study --dry-run                   # what it would run
+    python benchmarks/study/run_study.py --out runs/study --library ../study-code      # runs on a frozen library
 
 Each process runs with one torch thread (the fastest on shared cores, measured in issue 6); ``--workers`` processes
 run at once. Logs go to ``OUT/logs/``; failures are listed in ``OUT/failed.txt`` and do not stop the grid.
+``--library DIR`` runs the training processes on the library of a checkout (their ``PYTHONPATH``; a worktree of main
+at the version a block began with), while this script runs on the installed library.
 """
 
 import argparse
@@ -193,8 +196,38 @@ def train_args(job: Job) -> list[str]:
     return [*job.args, "--out", job.out]
 
 
-def run(jobs: list[Job], workers: int, out: str) -> int:
-    """Run the jobs, at most ``workers`` at once, each after the job it depends on. :return: the number that failed"""
+def check_library(path: str) -> str:
+    """
+    :param path: a checkout of this project (a worktree of main at the version a block runs)
+    :return: its absolute path, which becomes the ``PYTHONPATH`` of the training processes
+    """
+    path = os.path.abspath(path)
+    if not os.path.isfile(os.path.join(path, "sb3_road", "__init__.py")):
+        raise SystemExit(
+            f"--library {path}: no sb3_road package there (sb3_road/__init__.py); give a checkout of the project, "
+            "e.g. `git worktree add --detach ../study-code COMMIT` and --library ../study-code."
+        )
+    return path
+
+
+def child_environment(library: "str | None" = None) -> dict[str, str]:
+    """
+    :param library: the checkout whose library the training processes run (None: the installed one)
+    :return: the environment of the training processes (one torch thread each)
+    """
+    environment = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    if library is not None:
+        environment["PYTHONPATH"] = library  # before the installed package on the path of `sb3-road`
+    return environment
+
+
+def run(jobs: list[Job], workers: int, out: str, library: "str | None" = None) -> int:
+    """
+    Run the jobs, at most ``workers`` at once, each after the job it depends on.
+
+    :param library: see :func:`child_environment`
+    :return: the number that failed
+    """
     logs = os.path.join(out, "logs")
     os.makedirs(logs, exist_ok=True)
     for job in jobs:
@@ -204,7 +237,7 @@ def run(jobs: list[Job], workers: int, out: str) -> int:
     print(f"{len(jobs)} runs in the grid, {len(jobs) - len(todo)} already finished, {len(todo)} to run", flush=True)
     running: dict[subprocess.Popen, tuple[Job, float]] = {}
     failed = 0
-    environment = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    environment = child_environment(library)
     while todo or running:
         for process, (job, start) in list(running.items()):
             code = process.poll()
@@ -266,6 +299,12 @@ def main(argv: list[str] | None = None) -> int:
         "CLI's default, every 20,000 steps for a run of 100,000 or more, else only a final checkpoint)",
     )
     parser.add_argument(
+        "--library",
+        metavar="DIR",
+        help="run the training processes on the library of this checkout (their PYTHONPATH; e.g. a worktree of main at "
+        "the version a block runs), the harness itself on the installed one",
+    )
+    parser.add_argument(
         "--dry-run",
         action="store_true",
         help="print the commands that would run (--resume for a killed run; a finished run as a comment), run nothing",
@@ -284,6 +323,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--checkpoint-every {args.checkpoint_every}: give a number of steps, or 0 for the CLI's default.")
     every = preset["eval_every"] if args.checkpoint_every is None else args.checkpoint_every
     jobs = make_jobs(protocol, preset, grid, args.out, args.phase, every)
+    library = None if args.library is None else check_library(args.library)
+    prefix = [] if library is None else [f"PYTHONPATH={shlex.quote(library)}"]
     if args.dry_run:
         for job in jobs:  # what `run` would do with each: skip it, resume it, or start it
             if finished(job.out):
@@ -291,9 +332,9 @@ def main(argv: list[str] | None = None) -> int:
             elif (pid := running_pid(job.out)) is not None:  # `sb3-road train --resume` would refuse it
                 print(f"# running now (pid {pid}), not started again: {job.name} ({job.out})")
             else:
-                print(shlex.join(["sb3-road", "train", *train_args(job)]))  # quoted: a line runs as printed
+                print(" ".join([*prefix, shlex.join(["sb3-road", "train", *train_args(job)])]))  # runs as printed
         return 0
-    return 1 if run(jobs, args.workers, args.out) else 0
+    return 1 if run(jobs, args.workers, args.out, library) else 0
 
 
 if __name__ == "__main__":
