@@ -232,6 +232,40 @@ def test_library_runs_the_training_processes_on_that_checkout(run_study, tmp_pat
         run_study.main(["--out", str(out), "--library", str(tmp_path), "--dry-run", *filters])
 
 
+def _write_progress(folder, rows):
+    os.makedirs(folder, exist_ok=True)
+    with open(os.path.join(folder, "progress.csv"), "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def test_a_run_made_again_restores_the_model_only_where_every_logged_value_is_the_records(tmp_path, capsys):
+    same_run = _load_script("same_run")
+    record, again = str(tmp_path / "record"), str(tmp_path / "again")
+    rows = [
+        {"train/q_data": -12.885788917541504, "time/fps": 552, "eval/normalized_score": "", "time/total_timesteps": 1000},
+        {"train/q_data": -36.07698822021484, "time/fps": 20, "eval/normalized_score": 0.5, "time/total_timesteps": 2000},
+    ]
+    _write_progress(record, rows)
+    # another column order and another speed: the same run; one more row of the record: a prefix, the same run
+    _write_progress(again, [{k: row[k] for k in reversed(list(row))} | {"time/fps": 9} for row in rows[:1]])
+    assert same_run.differences(again, record) == []
+    _touch(again, "model.zip")
+    assert same_run.main([again, record, "--copy-model"]) == 0
+    assert os.path.isfile(os.path.join(record, "model.zip")) and "the same run (1 rows" in capsys.readouterr().out
+    with pytest.raises(SystemExit):  # the record has its model now: nothing to restore
+        same_run.main([again, record, "--copy-model"])
+    os.remove(os.path.join(record, "model.zip"))
+    # the last digit of one loss differs: not the same run, and the model stays out
+    _write_progress(again, [rows[0] | {"train/q_data": -12.885788917541503}, rows[1]])
+    assert same_run.main([again, record, "--copy-model"]) == 1
+    out = capsys.readouterr().out
+    assert "train/q_data: 1 of 2 rows differ, first row 0" in out and not os.path.exists(os.path.join(record, "model.zip"))
+    _write_progress(again, [rows[0] | {"train/extra": 1.0}])
+    assert same_run.differences(again, record) == [f"column 'train/extra' only in {again}"]
+
+
 def test_summary_reads_each_runs_folder_with_its_own_pretraining(summarize, tmp_path):
     # two sessions pre-trained the same task, backbone and seed; each fine-tuning run is set against its own
     # folder's pre-training, whatever path its config.yml recorded (the folders may have moved)
