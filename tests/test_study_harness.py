@@ -5,6 +5,7 @@ import importlib.util
 import math
 import os
 import shlex
+import shutil
 import socket
 import subprocess
 import sys
@@ -203,20 +204,27 @@ import sys
 def main():
     out = sys.argv[sys.argv.index("--out") + 1]
     os.makedirs(out, exist_ok=True)
-    for name in ("config.yml", "progress.csv", "model.zip"):
+    for name in ("config.yml", "model.zip"):
         open(os.path.join(out, name), "w").close()
+    with open(os.path.join(out, "progress.csv"), "w") as file:
+        file.write("train/loss,time/fps\\n0.5,100\\n")
     with open(os.path.join(out, "summary.yml"), "w") as file:
         file.write(f"library: {os.path.abspath(__file__)}\\n")
     return 0
 """
 
 
+def _fake_library(folder):
+    """:return: a checkout whose ``sb3-road train`` only writes a finished run's files (the harness is under test)"""
+    (folder / "sb3_road").mkdir(parents=True)
+    (folder / "sb3_road" / "__init__.py").write_text("")
+    (folder / "sb3_road" / "cli.py").write_text(FAKE_CLI)
+    return folder
+
+
 def test_library_runs_the_training_processes_on_that_checkout(run_study, tmp_path, capsys):
     # a block keeps the library it began with: its runs get a frozen checkout's package, the harness runs on main's
-    library = tmp_path / "frozen"
-    (library / "sb3_road").mkdir(parents=True)
-    (library / "sb3_road" / "__init__.py").write_text("")
-    (library / "sb3_road" / "cli.py").write_text(FAKE_CLI)
+    library = _fake_library(tmp_path / "frozen")
     out = tmp_path / "grid"
     filters = ["--tasks", "pointmaze-medium-diverse", "--backbones", "calql", "--methods", "fixed:0.3", "--seeds", "0"]
     assert run_study.main(["--out", str(out), "--library", str(library), "--dry-run", *filters]) == 0
@@ -230,6 +238,63 @@ def test_library_runs_the_training_processes_on_that_checkout(run_study, tmp_pat
             assert yaml.safe_load(file) == {"library": str(library / "sb3_road" / "cli.py")}
     with pytest.raises(SystemExit, match="no sb3_road package there"):
         run_study.main(["--out", str(out), "--library", str(tmp_path), "--dry-run", *filters])
+
+
+def _record(folder, progress):
+    """A finished run as ``raw.tar.xz`` brings it back: no model."""
+    os.makedirs(folder, exist_ok=True)
+    for name, text in (("config.yml", "seed: 0\n"), ("progress.csv", progress), ("summary.yml", "status: finished\n")):
+        with open(os.path.join(folder, name), "w") as file:
+            file.write(text)
+
+
+def test_a_pretraining_on_record_is_made_again_and_taken_only_if_it_is_the_records_run(run_study, tmp_path, capsys):
+    # a wiped machine keeps the records, not the models: a seed whose block is half run needs its model again
+    library = _fake_library(tmp_path / "frozen")
+    out = str(tmp_path / "grid")
+    task = ["--tasks", "pointmaze-medium-diverse", "--backbones", "calql", "--library", str(library)]
+    filters = [*task, "--methods", "fixed:0.3", "road:bonus=ucb1", "--seeds", "0", "1", "2", "--out", out]
+    protocol, preset = run_study.load_protocol(os.path.join(ROOT, "benchmarks", "study", "protocol.yml"), "cpu")
+    grid = run_study.cells(protocol, ["pointmaze-medium-diverse"], ["calql"], ["fixed:0.3", "road:bonus=ucb1"], [0, 1, 2])
+    jobs = {job.name: job for job in run_study.make_jobs(protocol, preset, grid, out, "all")}
+    pretrain = {seed: jobs[f"pretrain pointmaze-medium-diverse calql s{seed}"].out for seed in (0, 1, 2)}
+    fixed = {seed: jobs[f"finetune pointmaze-medium-diverse calql fixed:0.3 s{seed}"].out for seed in (0, 1, 2)}
+    road = {seed: jobs[f"finetune pointmaze-medium-diverse calql road:bonus=ucb1 s{seed}"].out for seed in (0, 1, 2)}
+    # seed 0: made again it logs what its record logged (the fake's run); seed 1: another loss; seed 2: both
+    # fine-tuning runs on record, so its model is not needed
+    _record(pretrain[0], "time/fps,train/loss\n7,0.5\n")
+    _record(pretrain[1], "train/loss,time/fps\n0.25,100\n")
+    _record(pretrain[2], "train/loss\n0.75\n")
+    for run in (fixed[0], fixed[1], fixed[2], road[2]):
+        _record(run, "train/loss\n1.0\n")
+    assert run_study.main([*filters, "--dry-run"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    restore = {seed: os.path.join(out, "restore", os.path.relpath(pretrain[seed], out)) for seed in (0, 1)}
+    for seed in (0, 1):
+        line = next(line for line in lines if f"--out {restore[seed]} " in line)
+        assert line.startswith(f"PYTHONPATH={library} sb3-road train ")
+        assert line.endswith(f"&& python {os.path.join(ROOT, 'benchmarks', 'study', 'same_run.py')} {restore[seed]} "
+                             f"{pretrain[seed]} --copy-model")  # fmt: skip
+    skipped = [line for line in lines if line.startswith("# on record (its model is not kept), skipped: ")]
+    assert len(skipped) == 5  # seed 2's pre-training and four fine-tuning runs
+    assert run_study.main([*filters, "--workers", "1"]) == 1  # seed 1's pre-training failed
+    # seed 0: taken, and its ROAD run ran from it; the runs on record stayed as they were
+    assert os.path.isfile(os.path.join(pretrain[0], "model.zip")) and run_study.finished(road[0])
+    assert not os.path.exists(os.path.join(fixed[0], "model.zip"))
+    # seed 1: not the record's run: its model stays out and its ROAD run never started
+    assert not os.path.exists(os.path.join(pretrain[1], "model.zip")) and not os.path.exists(road[1])
+    with open(os.path.join(out, "failed.txt")) as file:
+        assert "pretrain pointmaze-medium-diverse calql s1" in file.read().split("\t")[0]
+    assert not os.path.exists(os.path.join(out, "restore", "pretrain", "pointmaze-medium-diverse", "calql", "s2"))
+    # a kill after the run was made again and before it was taken: taken at the next start, not made a third time
+    os.remove(os.path.join(pretrain[0], "model.zip"))
+    shutil.rmtree(road[0])
+    log = os.path.join(out, "logs", "pretrain_pointmaze-medium-diverse_calql_s0.log")
+    os.remove(log)
+    filters = [*task, "--methods", "road:bonus=ucb1", "--seeds", "0", "--out", out]
+    assert run_study.main([*filters, "--workers", "1"]) == 0
+    assert os.path.isfile(os.path.join(pretrain[0], "model.zip")) and run_study.finished(road[0])
+    assert not os.path.exists(log)
 
 
 def _write_progress(folder, rows):

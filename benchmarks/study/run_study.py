@@ -17,13 +17,18 @@ the protocol over all seeds before the next (the main block's five seeds before 
 
 Each process runs with one torch thread (the fastest on shared cores, measured in issue 6); ``--workers`` processes
 run at once. Logs go to ``OUT/logs/``; failures are listed in ``OUT/failed.txt`` and do not stop the grid.
-``--library DIR`` runs the training processes on the library of a checkout (their ``PYTHONPATH``; a worktree of main
-at the version a block began with), while this script runs on the installed library.
+
+On a wiped machine (``tar xJf results/raw.tar.xz -C runs`` brings back the records, not the models) a run on record
+counts as finished; a pre-training on record whose seed still has runs to do is made again in ``OUT/restore/``, and
+its model is taken only where ``same_run.py`` finds the record's run in every logged value (else it fails, and its
+runs are skipped). ``--library DIR`` runs the training processes on the library of a checkout (their
+``PYTHONPATH``; a worktree of main at the version a block began with), while this script runs on the installed one.
 """
 
 import argparse
 import os
 import shlex
+import shutil
 import subprocess
 import sys
 import time
@@ -35,6 +40,9 @@ from sb3_road.training import is_unfinished_run, running_pid
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))
+if HERE not in sys.path:
+    sys.path.insert(0, HERE)  # same_run.py, beside this script
+from same_run import differences  # noqa: E402
 
 
 @dataclass
@@ -47,6 +55,7 @@ class Job:
     depends_on: "Job | None" = None
     checkpoint_every: int = 0  # its --checkpoint-every (0: none given), which a resumed run is given again
     state: str = "waiting"  # waiting, running, done, failed, skipped
+    restore: "str | None" = None  # a pre-training on record whose model is gone: the folder where it is made again
     dependents: list["Job"] = field(default_factory=list)
 
 
@@ -59,6 +68,51 @@ def finished(path: str) -> bool:
     """:return: whether ``path`` holds a finished run (the run files and its summary)"""
     names = ("config.yml", "progress.csv", "model.zip", "summary.yml")
     return all(os.path.isfile(os.path.join(path, name)) for name in names)
+
+
+def recorded(path: str) -> bool:
+    """
+    :return: whether ``path`` holds the record of a finished run whose model is gone, as ``results/raw.tar.xz``
+        brings it back on a wiped machine (``config.yml``, ``progress.csv``, a ``summary.yml`` that says finished,
+        no ``model.zip``, no ``RUNNING`` marker)
+    """
+    names = ("config.yml", "progress.csv", "summary.yml")
+    if not all(os.path.isfile(os.path.join(path, name)) for name in names):
+        return False
+    if os.path.exists(os.path.join(path, "model.zip")) or is_unfinished_run(path):
+        return False
+    with open(os.path.join(path, "summary.yml")) as file:
+        summary = yaml.safe_load(file)
+    return isinstance(summary, dict) and summary.get("status") == "finished"
+
+
+def plan(jobs: list[Job], out: str) -> None:
+    """
+    Mark what a grid brought back from the records needs (a wiped machine): a fine-tuning run on record is done; a
+    pre-training on record is done too unless a fine-tuning run still needs its model, which it then makes again in
+    ``OUT/restore/`` (``Job.restore``) and takes only where the run is the record's in every logged value
+    (``same_run.py``: the same seed, library, data and kind of CPU give the same run).
+    """
+    for job in jobs:
+        if finished(job.out) or (job.depends_on is not None and recorded(job.out)):
+            job.state = "done"
+    for job in jobs:
+        if job.depends_on is None and job.state == "waiting" and recorded(job.out):
+            if all(dependent.state == "done" for dependent in job.dependents):
+                job.state = "done"
+            else:
+                job.restore = os.path.join(out, "restore", os.path.relpath(job.out, out))
+
+
+def take_restored(job: Job) -> list[str]:
+    """
+    :param job: a pre-training made again in ``job.restore``
+    :return: what differs from its record (nothing: its model is copied into the record's folder)
+    """
+    found = differences(job.restore, job.out)
+    if not found:
+        shutil.copy2(os.path.join(job.restore, "model.zip"), os.path.join(job.out, "model.zip"))
+    return found
 
 
 def load_protocol(path: str, preset: str) -> tuple[dict, dict]:
@@ -191,9 +245,25 @@ def train_args(job: Job) -> list[str]:
         on from its last checkpoint, or from the start when it has none; with the job's ``--checkpoint-every``, which
         a resumed run may change, so that a run begun without checkpoints gets them), else the job's own arguments
     """
-    if is_unfinished_run(job.out):
-        return ["--resume", job.out, *(["--checkpoint-every", str(job.checkpoint_every)] if job.checkpoint_every else [])]
-    return [*job.args, "--out", job.out]
+    target = job.restore or job.out
+    if is_unfinished_run(target):
+        return ["--resume", target, *(["--checkpoint-every", str(job.checkpoint_every)] if job.checkpoint_every else [])]
+    return [*job.args, "--out", target]
+
+
+def _report(job: Job, found: list[str], out: str, why: str) -> int:
+    """Print and list a failed job (its dependents are skipped). :return: 1 if it failed, else 0"""
+    if job.state != "failed":
+        return 0
+    for line in found:
+        print(f"  not the run of its record: {job.name}: {line}", flush=True)
+    if found:
+        why = f"made again in {job.restore}, not the run of its record ({len(found)} differences; same_run.py lists them)"
+    with open(os.path.join(out, "failed.txt"), "a") as file:
+        file.write(f"{job.name}\t{job.out}\t{why}\n")
+    for dependent in job.dependents:
+        dependent.state = "skipped"
+    return 1
 
 
 def check_library(path: str) -> str:
@@ -230,13 +300,16 @@ def run(jobs: list[Job], workers: int, out: str, library: "str | None" = None) -
     """
     logs = os.path.join(out, "logs")
     os.makedirs(logs, exist_ok=True)
-    for job in jobs:
-        if finished(job.out):
-            job.state = "done"
+    plan(jobs, out)
+    failed = 0
+    for job in jobs:  # made again before a kill took the session, not yet compared with its record
+        if job.restore is not None and finished(job.restore):
+            found = take_restored(job)
+            job.state = "failed" if found else "done"
+            failed += _report(job, found, out, "")
     todo = [job for job in jobs if job.state == "waiting"]
     print(f"{len(jobs)} runs in the grid, {len(jobs) - len(todo)} already finished, {len(todo)} to run", flush=True)
     running: dict[subprocess.Popen, tuple[Job, float]] = {}
-    failed = 0
     environment = child_environment(library)
     while todo or running:
         for process, (job, start) in list(running.items()):
@@ -244,22 +317,18 @@ def run(jobs: list[Job], workers: int, out: str, library: "str | None" = None) -
             if code is None:
                 continue
             del running[process]
-            job.state = "done" if code == 0 and finished(job.out) else "failed"
+            found = take_restored(job) if job.restore is not None and code == 0 and finished(job.restore) else []
+            job.state = "done" if code == 0 and not found and finished(job.out) else "failed"
             done = sum(j.state == "done" for j in jobs)
             print(f"[{done}/{len(jobs)}] {job.state:6s} {time.time() - start:6.0f} s  {job.name}", flush=True)
-            if job.state == "failed":
-                failed += 1
-                with open(os.path.join(out, "failed.txt"), "a") as file:
-                    file.write(f"{job.name}\t{job.out}\texit {code}\n")
-                for dependent in job.dependents:
-                    dependent.state = "skipped"
+            failed += _report(job, found, out, f"exit {code}")
         todo = [job for job in todo if job.state == "waiting"]
         ready = [job for job in todo if job.depends_on is None or job.depends_on.state == "done"]
         while ready and len(running) < workers:
             job = ready.pop(0)
             todo.remove(job)
             job.state = "running"
-            os.makedirs(os.path.dirname(job.out), exist_ok=True)
+            os.makedirs(os.path.dirname(job.restore or job.out), exist_ok=True)
             command = ["sb3-road", "train", *train_args(job), "--num-threads", "1", "--no-progress"]
             log = open(os.path.join(logs, safe(job.name) + ".log"), "w")
             log.write(shlex.join(command) + "\n")
@@ -326,11 +395,18 @@ def main(argv: list[str] | None = None) -> int:
     library = None if args.library is None else check_library(args.library)
     prefix = [] if library is None else [f"PYTHONPATH={shlex.quote(library)}"]
     if args.dry_run:
-        for job in jobs:  # what `run` would do with each: skip it, resume it, or start it
-            if finished(job.out):
+        plan(jobs, args.out)
+        for job in jobs:  # what `run` would do with each: skip it, resume it, start it, or make it again
+            if job.state == "done" and not finished(job.out):
+                print(f"# on record (its model is not kept), skipped: {job.name} ({job.out})")
+            elif job.state == "done":
                 print(f"# finished, skipped: {job.name} ({job.out})")
-            elif (pid := running_pid(job.out)) is not None:  # `sb3-road train --resume` would refuse it
-                print(f"# running now (pid {pid}), not started again: {job.name} ({job.out})")
+            elif (pid := running_pid(job.restore or job.out)) is not None:  # `sb3-road train --resume` would refuse it
+                print(f"# running now (pid {pid}), not started again: {job.name} ({job.restore or job.out})")
+            elif job.restore is not None:  # made again, then taken only if it is the record's run
+                command = [] if finished(job.restore) else [*prefix, shlex.join(["sb3-road", "train", *train_args(job)]), "&&"]
+                check = shlex.join(["python", os.path.join(HERE, "same_run.py"), job.restore, job.out, "--copy-model"])
+                print(" ".join([*command, check]))
             else:
                 print(" ".join([*prefix, shlex.join(["sb3-road", "train", *train_args(job)])]))  # runs as printed
         return 0
