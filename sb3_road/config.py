@@ -34,8 +34,11 @@ ALGORITHMS: dict[str, tuple[str, str]] = {
 
 #: Algorithms that pre-train offline inside ``learn()`` (their constructor takes ``offline_steps``).
 OFFLINE_ALGORITHMS = ("calql", "cql")
-# a top-level key of an rl-zoo3 file: a Gymnasium id (``Name-vN``, maybe with a namespace) or ``default``
-ENTRY_KEY = re.compile(r"^(?:[\w.-]+/)?[\w.:-]+-v\d+$|^default$")
+# a top-level key of an rl-zoo3 file: a Gymnasium id (``Name-vN``, maybe with a module and a namespace,
+# ``module:ns/Name-vN``), ``default`` or ``atari``
+ENTRY_KEY = re.compile(r"^(?:[\w.]+:)?(?:[\w.-]+/)?[\w.-]+-v\d+$|^(?:default|atari)$")
+#: Run keys that hold names (plots, sweeps): ``-p key=value`` keeps their text as written.
+NAME_KEYS = ("label", "task")
 
 #: Run keys (everything that is not a constructor argument of the algorithm) and their defaults.
 RUN_DEFAULTS: dict[str, Any] = {
@@ -254,7 +257,9 @@ def parse_overrides(items: list[str] | None) -> dict[str, Any]:
         key, value = item.split("=", 1)
         if not key.strip():
             raise ValueError(f"-p {item!r} names no key: give key=value (e.g. -p learning_rate=3e-4).")
-        overrides[key.strip()] = parse_value(value.strip())
+        key = key.strip()
+        # names are kept as written (YAML would read label=0.10 as 0.1, task=007 as 7)
+        overrides[key] = value.strip() if key in NAME_KEYS else parse_value(value.strip())
     return overrides
 
 
@@ -338,21 +343,24 @@ def load_config_file(path: str | os.PathLike, env_id: str | None = None) -> dict
                 f"it has: {', '.join(map(str, entries))}."
             )
         return config
-    entries = _environment_entries(content)
-    if entries:
-        flat = [str(k) for k in content if k not in entries]
-        raise ValueError(
-            f"Config file {path!r} mixes rl-zoo3's layout (entries per environment: {', '.join(entries)}) with top-level "
-            f"run keys ({', '.join(flat)}); move those keys into each environment's entry, or drop the entries for a "
-            "flat configuration."
-        )
+    _check_one_layout(content, f"Config file {path!r}")
     return dict(content)
 
 
-def _environment_entries(content: dict[str, Any]) -> list[str]:
-    """:return: the top-level keys of a configuration that look like rl-zoo3 entries (a Gymnasium id or ``default``
-    holding a mapping)"""
-    return [str(k) for k, v in content.items() if isinstance(v, dict) and ENTRY_KEY.match(str(k))]
+def _check_one_layout(content: dict[str, Any], source: str) -> None:
+    """
+    :param content: a flat configuration (not rl-zoo3's layout)
+    :param source: what holds it, for the message
+    :raises ValueError: when it also holds rl-zoo3 entries (an environment id or ``default`` holding a mapping)
+    """
+    entries = [str(k) for k, v in content.items() if isinstance(v, dict) and ENTRY_KEY.match(str(k))]
+    if entries:
+        flat = [str(k) for k in content if str(k) not in entries]
+        raise ValueError(
+            f"{source} mixes rl-zoo3's layout (entries per environment: {', '.join(entries)}) with top-level run keys "
+            f"({', '.join(flat)}); move those keys into each environment's entry, or drop the entries for a flat "
+            "configuration."
+        )
 
 
 def _is_zoo_layout(content: dict[str, Any]) -> bool:
@@ -462,7 +470,7 @@ def normalize_config(config: dict[str, Any]) -> dict[str, Any]:
     max_q = config["max_q"]
     if max_q is not None and (isinstance(max_q, bool) or not isinstance(max_q, (int, float)) or not 0 < max_q < math.inf):
         raise ValueError(f"'max_q' must be a positive number (or null for no bound), got {max_q!r}.")
-    for key in ("label", "task"):  # names in plots and sweeps: a number given with -p key=1 is taken as its text
+    for key in NAME_KEYS:  # names in plots and sweeps: a number (a YAML file's `label: 1`) is taken as its text
         value = config[key]
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             config[key] = str(value)
@@ -569,6 +577,8 @@ def resolve_config(
             if env_id not in base:
                 raise ValueError(f"No entry for environment {env_id!r}{_suggest(env_id, base)} in the config.")
             base = dict(base[env_id])
+        else:
+            _check_one_layout(base, "The config")
     else:
         base = load_config_file(config, env_id)
     if env_id is not None:

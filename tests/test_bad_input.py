@@ -188,7 +188,7 @@ def case_no_eval_episodes(tmp_path):
 
 
 def case_label_not_a_name(tmp_path):
-    return train(write_npz(tmp_path / "d.npz"), tmp_path / "run", "-p", "label=[a]")
+    return train(write_npz(tmp_path / "d.npz"), tmp_path / "run", "-p", "label=")
 
 
 def case_mixed_config_layout(tmp_path):
@@ -226,7 +226,7 @@ CASES = [
     ("a dataset file that is not .npz", case_dataset_not_npz, "is a file but not an .npz file"),
     ("-p without a key", case_empty_key, "names no key"),
     ("negative --eval-episodes", case_no_eval_episodes, "'eval_episodes' must be a positive integer"),
-    ("-p label=[a]", case_label_not_a_name, "'label' must be a name (a non-empty string), got ['a']"),
+    ("-p label= (empty)", case_label_not_a_name, "'label' must be a name (a non-empty string), got ''"),
     ("config file of both layouts", case_mixed_config_layout, "mixes rl-zoo3's layout"),
     ("--env and -p env= that differ", case_two_envs, "name two environments; keep one"),
 ]

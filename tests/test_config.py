@@ -163,9 +163,11 @@ def test_bad_keys(change, message):
         resolve_config(config)
 
 
-def test_a_number_as_label_or_task_is_its_text():
-    config = resolve_config(tiny("unused.npz"), parse_overrides(["label=1", "task=0.5"]))
-    assert (config["label"], config["task"]) == ("1", "0.5")
+def test_a_label_or_task_is_kept_as_written():
+    # -p keeps a name's text (YAML would read 0.10 as 0.1 and 007 as 7); a number in a YAML file becomes its text
+    config = resolve_config(tiny("unused.npz"), parse_overrides(["label=0.10", "task=007"]))
+    assert (config["label"], config["task"]) == ("0.10", "007")
+    assert resolve_config(tiny("unused.npz", label=1))["label"] == "1"
 
 
 def test_offline_steps_need_an_offline_algorithm():
@@ -199,6 +201,8 @@ def test_bad_build_inputs(tmp_path, npz_dataset):
         load_config_file(str(zoo), "C-v0")
     with pytest.raises(ValueError, match="pick one with --env"):
         load_config_file(str(zoo))
+    with pytest.raises(ValueError, match=r"The config mixes rl-zoo3's layout \(entries per environment: A-v0\)"):
+        resolve_config({"algo": "calql", "A-v0": {"policy": "MlpPolicy"}})
     mixed = tmp_path / "mixed.yml"
     mixed.write_text("algo: calql\nA-v0: {policy: MlpPolicy}\n")
     with pytest.raises(

@@ -219,10 +219,12 @@ def _fake_library(folder):
     (folder / "sb3_road").mkdir(parents=True)
     (folder / "sb3_road" / "__init__.py").write_text("")
     (folder / "sb3_road" / "cli.py").write_text(FAKE_CLI)
+    shutil.copytree(os.path.join(ROOT, "zoo_configs"), folder / "zoo_configs")
     return folder
 
 
-def test_library_runs_the_training_processes_on_that_checkout(run_study, tmp_path, capsys):
+def test_library_runs_the_training_processes_on_that_checkout(run_study, tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("PYTHONPATH", raising=False)  # the dry run prints what the runs get: the library alone
     # a block keeps the library it began with: its runs get a frozen checkout's package, the harness runs on main's
     library = _fake_library(tmp_path / "frozen")
     out = tmp_path / "grid"
@@ -236,19 +238,23 @@ def test_library_runs_the_training_processes_on_that_checkout(run_study, tmp_pat
     for path in summaries:
         with open(path) as file:
             assert yaml.safe_load(file) == {"library": str(library / "sb3_road" / "cli.py")}
-    with pytest.raises(SystemExit, match="no sb3_road package there"):
+    assert all(line.split()[3] == str(library / "zoo_configs" / "calql.yml") for line in lines)  # its config files
+    with pytest.raises(SystemExit, match=r"no sb3_road/__init__\.py there"):
         run_study.main(["--out", str(out), "--library", str(tmp_path), "--dry-run", *filters])
 
 
 def _record(folder, progress):
     """A finished run as ``raw.tar.xz`` brings it back: no model."""
     os.makedirs(folder, exist_ok=True)
-    for name, text in (("config.yml", "seed: 0\n"), ("progress.csv", progress), ("summary.yml", "status: finished\n")):
+    for name, text in (("config.yml", ""), ("progress.csv", progress), ("summary.yml", "status: finished\n")):
         with open(os.path.join(folder, name), "w") as file:
             file.write(text)
 
 
-def test_a_pretraining_on_record_is_made_again_and_taken_only_if_it_is_the_records_run(run_study, tmp_path, capsys):
+def test_a_pretraining_on_record_is_made_again_and_taken_only_if_it_is_the_records_run(
+    run_study, tmp_path, capsys, monkeypatch
+):
+    monkeypatch.delenv("PYTHONPATH", raising=False)  # the dry run prints what the runs get: the library alone
     # a wiped machine keeps the records, not the models: a seed whose block is half run needs its model again
     library = _fake_library(tmp_path / "frozen")
     out = str(tmp_path / "grid")
@@ -313,22 +319,37 @@ def test_a_run_made_again_restores_the_model_only_where_every_logged_value_is_th
         {"train/q_data": -36.07698822021484, "time/fps": 20, "eval/normalized_score": 0.5, "time/total_timesteps": 2000},
     ]
     _write_progress(record, rows)
-    # another column order and another speed: the same run; one more row of the record: a prefix, the same run
-    _write_progress(again, [{k: row[k] for k in reversed(list(row))} | {"time/fps": 9} for row in rows[:1]])
+    # another column order, another speed, another checkpoint interval: the same run
+    _write_progress(again, [{k: row[k] for k in reversed(list(row))} | {"time/fps": 9} for row in rows])
+    for folder in (record, again):
+        with open(os.path.join(folder, "config.yml"), "w") as file:
+            yaml.safe_dump({"seed": 0, "online_steps": 2000, "checkpoint_every": 1000 if folder == record else 0}, file)
     assert same_run.differences(again, record) == []
     _touch(again, "model.zip")
     assert same_run.main([again, record, "--copy-model"]) == 0
-    assert os.path.isfile(os.path.join(record, "model.zip")) and "the same run (1 rows" in capsys.readouterr().out
+    assert os.path.isfile(os.path.join(record, "model.zip")) and "the same run (2 rows" in capsys.readouterr().out
+    assert not os.path.exists(os.path.join(record, "model.zip.partial"))
     with pytest.raises(SystemExit):  # the record has its model now: nothing to restore
         same_run.main([again, record, "--copy-model"])
     os.remove(os.path.join(record, "model.zip"))
+    # fewer rows: the same run only as a prefix (a run with fewer online steps), never one whose model is taken
+    _write_progress(again, rows[:1])
+    assert same_run.differences(again, record) == [f"progress.csv has 1 rows in {again} and 2 in {record}"]
+    assert same_run.differences(again, record, prefix=True) == []
+    with pytest.raises(SystemExit):
+        same_run.main([again, record, "--copy-model", "--prefix"])
     # the last digit of one loss differs: not the same run, and the model stays out
     _write_progress(again, [rows[0] | {"train/q_data": -12.885788917541503}, rows[1]])
     assert same_run.main([again, record, "--copy-model"]) == 1
     out = capsys.readouterr().out
     assert "train/q_data: 1 of 2 rows differ, first row 0" in out and not os.path.exists(os.path.join(record, "model.zip"))
-    _write_progress(again, [rows[0] | {"train/extra": 1.0}])
+    _write_progress(again, [rows[0] | {"train/extra": 1.0}, rows[1]])
     assert same_run.differences(again, record) == [f"column 'train/extra' only in {again}"]
+    # another setting in config.yml
+    _write_progress(again, rows)
+    with open(os.path.join(again, "config.yml"), "w") as file:
+        yaml.safe_dump({"seed": 1, "online_steps": 2000}, file)
+    assert same_run.differences(again, record) == ["config.yml: seed is 1 / 0"]
 
 
 def test_summary_reads_each_runs_folder_with_its_own_pretraining(summarize, tmp_path):

@@ -28,7 +28,6 @@ runs are skipped). ``--library DIR`` runs the training processes on the library 
 import argparse
 import os
 import shlex
-import shutil
 import subprocess
 import sys
 import time
@@ -42,7 +41,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))
 if HERE not in sys.path:
     sys.path.insert(0, HERE)  # same_run.py, beside this script
-from same_run import differences  # noqa: E402
+from same_run import copy_model, differences  # noqa: E402
 
 
 @dataclass
@@ -109,9 +108,12 @@ def take_restored(job: Job) -> list[str]:
     :param job: a pre-training made again in ``job.restore``
     :return: what differs from its record (nothing: its model is copied into the record's folder)
     """
-    found = differences(job.restore, job.out)
+    try:
+        found = differences(job.restore, job.out)
+    except Exception as error:  # an unreadable progress.csv: not shown to be the record's run
+        found = [f"could not compare the two runs ({type(error).__name__}: {error})"]
     if not found:
-        shutil.copy2(os.path.join(job.restore, "model.zip"), os.path.join(job.out, "model.zip"))
+        copy_model(job.restore, job.out)
     return found
 
 
@@ -166,10 +168,11 @@ def cells(protocol: dict, tasks, backbones, methods, seeds, order: str = "seed")
     return [cell for cell, _ in sorted(out, key=key)]
 
 
-def base_args(protocol: dict, preset: dict, task: str, backbone: str, seed: int) -> list[str]:
+def base_args(protocol: dict, preset: dict, task: str, backbone: str, seed: int, root: str = ROOT) -> list[str]:
+    """:param root: the checkout whose ``zoo_configs/`` the runs read (``--library``'s, else this one)"""
     spec = protocol["tasks"][task]
     args = [
-        os.path.join(ROOT, "zoo_configs", f"{backbone}.yml"),
+        os.path.join(root, "zoo_configs", f"{backbone}.yml"),
         "--env", spec["env"], "--dataset", spec["dataset"], "--algo", backbone, "--seed", str(seed),
         "--eval-every", str(preset["eval_every"]), "--eval-episodes", str(spec.get("eval_episodes", preset["eval_episodes"])),
     ]  # fmt: skip
@@ -187,9 +190,16 @@ def base_args(protocol: dict, preset: dict, task: str, backbone: str, seed: int)
 
 
 def make_jobs(
-    protocol: dict, preset: dict, grid: list[tuple[str, str, str, int]], out: str, phase: str, checkpoint_every: int = 0
+    protocol: dict,
+    preset: dict,
+    grid: list[tuple[str, str, str, int]],
+    out: str,
+    phase: str,
+    checkpoint_every: int = 0,
+    root: str = ROOT,
 ) -> list[Job]:
     """
+    :param root: see :func:`base_args`
     :param checkpoint_every: ``--checkpoint-every`` of every run (steps between two checkpoints, so that a kill
         loses at most that many steps); 0 leaves the CLI's default (a run under 100,000 steps: only its final one)
     :return: one pre-training job per (task, backbone, seed) of ``grid``, then (``phase="all"``) one fine-tuning job
@@ -203,7 +213,7 @@ def make_jobs(
         if key not in pretrain:
             folder = os.path.join(out, "pretrain", task, backbone, f"s{seed}")
             args = [
-                *base_args(protocol, preset, task, backbone, seed),
+                *base_args(protocol, preset, task, backbone, seed, root),
                 "--online-steps",
                 "0",
                 "--mixing",
@@ -219,7 +229,7 @@ def make_jobs(
         label, mixing, params = method_entry(method)
         folder = os.path.join(out, "finetune", task, backbone, safe(label), f"s{seed}")
         args = [
-            *base_args(protocol, preset, task, backbone, seed),
+            *base_args(protocol, preset, task, backbone, seed, root),
             "--mixing",
             mixing,
             "--pretrained",
@@ -269,14 +279,16 @@ def _report(job: Job, found: list[str], out: str, why: str) -> int:
 def check_library(path: str) -> str:
     """
     :param path: a checkout of this project (a worktree of main at the version a block runs)
-    :return: its absolute path, which becomes the ``PYTHONPATH`` of the training processes
+    :return: its absolute path, which becomes the ``PYTHONPATH`` of the training processes (whose
+        ``zoo_configs/`` they read too)
     """
     path = os.path.abspath(path)
-    if not os.path.isfile(os.path.join(path, "sb3_road", "__init__.py")):
-        raise SystemExit(
-            f"--library {path}: no sb3_road package there (sb3_road/__init__.py); give a checkout of the project, "
-            "e.g. `git worktree add --detach ../study-code COMMIT` and --library ../study-code."
-        )
+    for name in ("sb3_road/__init__.py", "zoo_configs"):
+        if not os.path.exists(os.path.join(path, name)):
+            raise SystemExit(
+                f"--library {path}: no {name} there; give a checkout of the project (its library and zoo_configs), "
+                "e.g. `git worktree add --detach ../study-code COMMIT` and --library ../study-code."
+            )
     return path
 
 
@@ -286,8 +298,8 @@ def child_environment(library: "str | None" = None) -> dict[str, str]:
     :return: the environment of the training processes (one torch thread each)
     """
     environment = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    if library is not None:
-        environment["PYTHONPATH"] = library  # before the installed package on the path of `sb3-road`
+    if library is not None:  # before the installed package on the path of `sb3-road`
+        environment["PYTHONPATH"] = os.pathsep.join([library, *filter(None, [os.environ.get("PYTHONPATH")])])
     return environment
 
 
@@ -308,7 +320,9 @@ def run(jobs: list[Job], workers: int, out: str, library: "str | None" = None) -
             job.state = "failed" if found else "done"
             failed += _report(job, found, out, "")
     todo = [job for job in jobs if job.state == "waiting"]
-    print(f"{len(jobs)} runs in the grid, {len(jobs) - len(todo)} already finished, {len(todo)} to run", flush=True)
+    done, left_out = sum(job.state == "done" for job in jobs), sum(job.state in ("failed", "skipped") for job in jobs)
+    not_run = f", {left_out} failed or skipped" if left_out else ""
+    print(f"{len(jobs)} runs in the grid, {done} already finished{not_run}, {len(todo)} to run", flush=True)
     running: dict[subprocess.Popen, tuple[Job, float]] = {}
     environment = child_environment(library)
     while todo or running:
@@ -370,8 +384,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--library",
         metavar="DIR",
-        help="run the training processes on the library of this checkout (their PYTHONPATH; e.g. a worktree of main at "
-        "the version a block runs), the harness itself on the installed one",
+        help="run the training processes on the library and zoo_configs of this checkout (put first on their PYTHONPATH; "
+        "e.g. a worktree of main at the version a block runs), the harness itself on the installed one",
     )
     parser.add_argument(
         "--dry-run",
@@ -391,9 +405,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.checkpoint_every is not None and args.checkpoint_every < 0:
         parser.error(f"--checkpoint-every {args.checkpoint_every}: give a number of steps, or 0 for the CLI's default.")
     every = preset["eval_every"] if args.checkpoint_every is None else args.checkpoint_every
-    jobs = make_jobs(protocol, preset, grid, args.out, args.phase, every)
     library = None if args.library is None else check_library(args.library)
-    prefix = [] if library is None else [f"PYTHONPATH={shlex.quote(library)}"]
+    jobs = make_jobs(protocol, preset, grid, args.out, args.phase, every, library or ROOT)
+    prefix = [] if library is None else [f"PYTHONPATH={shlex.quote(child_environment(library)['PYTHONPATH'])}"]
     if args.dry_run:
         plan(jobs, args.out)
         for job in jobs:  # what `run` would do with each: skip it, resume it, start it, or make it again
