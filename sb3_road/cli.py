@@ -171,12 +171,7 @@ def _run_train(args: argparse.Namespace) -> int:
     else:
         if args.force:
             raise BadInput("--force only goes with --resume DIR (to resume with a changed configuration).")
-        if isinstance(overrides.get("env"), str):  # -p env=ID is --env ID: it also picks the entry of an rl-zoo3 file
-            env = overrides.pop("env")
-            if args.env is not None and args.env != env:
-                raise BadInput(f"--env {args.env} and -p env={env} name two environments; keep one.")
-            args.env = env
-        if args.config is None and args.env is None:
+        if args.config is None and args.env is None and not isinstance(overrides.get("env"), str):
             raise BadInput("Give a CONFIG.yml or --env ID (and --dataset ID|PATH); see `sb3-road train --help`.")
         # fails early, before any folder is made
         resolved = resolve_config(args.config, overrides, args.env, use_domain_defaults=True)

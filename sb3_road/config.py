@@ -561,11 +561,17 @@ def resolve_config(
         has an entry (``sb3-road train --env ID`` without a config file); the result's ``defaults_from`` names the file
     :return: the resolved configuration
     """
+    overrides = dict(overrides or {})
+    if isinstance(overrides.get("env"), str):  # -p env=ID is --env ID: it also picks the entry of an rl-zoo3 file
+        env = overrides.pop("env")
+        if env_id is not None and env_id != env:
+            raise ValueError(f"--env {env_id} and -p env={env} name two environments; keep one.")
+        env_id = env
     if config is None:
         base: dict[str, Any] = {}
         found = None
         if use_domain_defaults:
-            found = domain_defaults(env_id or (overrides or {}).get("env"), (overrides or {}).get("algo"))
+            found = domain_defaults(env_id, overrides.get("algo"))
         if found is not None:
             base, path = found
             base["defaults_from"] = os.path.relpath(path, os.path.dirname(os.path.dirname(path)))
@@ -588,9 +594,9 @@ def resolve_config(
     for zoo_key, key in ZOO_ALIASES.items():  # so that --online-steps replaces the file's n_timesteps
         if zoo_key in base and key not in base:
             base[key] = base.pop(zoo_key)
-    if base.get("replay_buffer_kwargs") and {"dataset", "offline_fraction"} & set(overrides or {}):
+    if base.get("replay_buffer_kwargs") and {"dataset", "offline_fraction"} & set(overrides):
         _lift_buffer_keys(base)  # so that --dataset replaces the file's dataset instead of clashing with it
-    base.update(overrides or {})
+    base.update(overrides)
     return normalize_config(base)
 
 
