@@ -424,7 +424,15 @@ def normalize_config(config: dict[str, Any]) -> dict[str, Any]:
         if key in RESERVED and key not in RUN_DEFAULTS:
             raise ValueError(f"The key {key!r} is set by the run itself; remove it from the configuration.")
         if key not in allowed:
-            raise ValueError(f"Unknown configuration key {key!r}{_suggest(key, allowed)} for algorithm {config['algo']!r}.")
+            entry = (
+                f" It holds a mapping: if {key!r} is an rl-zoo3 entry (one environment's settings), move the top-level run"
+                " keys into it, or drop it for a flat configuration."
+                if isinstance(config[key], dict)
+                else ""
+            )
+            raise ValueError(
+                f"Unknown configuration key {key!r}{_suggest(key, allowed)} for algorithm {config['algo']!r}.{entry}"
+            )
     if config["checkpoint_every"] == "auto":
         every, minimum = AUTO_CHECKPOINT
         steps = [config[key] for key in ("offline_steps", "online_steps")]

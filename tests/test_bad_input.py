@@ -196,6 +196,11 @@ def case_mixed_config_layout(tmp_path):
     return ["train", str(tmp_path / "c.yml"), "--env", POINT_ENV_ID, "--out", str(tmp_path / "run"), "--no-progress"]
 
 
+def case_mixed_config_unnamed_entry(tmp_path):
+    (tmp_path / "c.yml").write_text(f"algo: calql\nhopper: {{offline_steps: 10}}\nenv: {POINT_ENV_ID}\n")
+    return ["train", str(tmp_path / "c.yml"), "--out", str(tmp_path / "run"), "--no-progress"]
+
+
 def case_two_envs(tmp_path):
     return train(write_npz(tmp_path / "d.npz"), tmp_path / "run", "-p", "env=Pendulum-v1")
 
@@ -228,6 +233,7 @@ CASES = [
     ("negative --eval-episodes", case_no_eval_episodes, "'eval_episodes' must be a positive integer"),
     ("-p label= (empty)", case_label_not_a_name, "'label' must be a name (a non-empty string), got ''"),
     ("config file of both layouts", case_mixed_config_layout, "mixes rl-zoo3's layout"),
+    ("config file with an entry not named like an id", case_mixed_config_unnamed_entry, "It holds a mapping: if 'hopper'"),
     ("--env and -p env= that differ", case_two_envs, "name two environments; keep one"),
 ]
 

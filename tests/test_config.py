@@ -209,6 +209,13 @@ def test_bad_build_inputs(tmp_path, npz_dataset):
         ValueError, match=r"mixes rl-zoo3's layout \(entries per environment: A-v0\) with top-level run keys \(algo\)"
     ):
         load_config_file(str(mixed), "A-v0")
+    # an entry whose name is not an environment id: the unknown key says what a mapping there may be
+    with pytest.raises(
+        ValueError, match=r"Unknown configuration key 'hopper'.* It holds a mapping: if 'hopper' is an rl-zoo3"
+    ):
+        resolve_config({"algo": "calql", "hopper": {"policy": "MlpPolicy"}})
+    with pytest.raises(ValueError, match=r"Unknown configuration key 'hopper' for algorithm 'calql'\.$"):
+        resolve_config({"algo": "calql", "hopper": 3})
 
 
 @pytest.mark.parametrize("algo", ["calql", "cql"])
