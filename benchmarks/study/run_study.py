@@ -52,10 +52,16 @@ class Job:
     out: str
     args: list[str]
     depends_on: "Job | None" = None
-    checkpoint_every: int = 0  # its --checkpoint-every (0: none given), which a resumed run is given again
     state: str = "waiting"  # waiting, running, done, failed, skipped
     restore: "str | None" = None  # a pre-training on record whose model is gone: the folder where it is made again
     dependents: list["Job"] = field(default_factory=list)
+
+    @property
+    def checkpoint_every(self) -> int:
+        """:return: the ``--checkpoint-every`` of its arguments (0: none given), which a resumed run is given again"""
+        if "--checkpoint-every" not in self.args:
+            return 0
+        return int(self.args[self.args.index("--checkpoint-every") + 1])
 
 
 def safe(text: str) -> str:
@@ -63,10 +69,17 @@ def safe(text: str) -> str:
     return "".join(char if char.isalnum() or char in "-_.=" else "_" for char in text)
 
 
-def finished(path: str) -> bool:
-    """:return: whether ``path`` holds a finished run (the run files and its summary)"""
-    names = ("config.yml", "progress.csv", "model.zip", "summary.yml")
+RECORD_FILES = ("config.yml", "progress.csv", "summary.yml")  # what results/raw.tar.xz keeps of a finished run
+
+
+def has_files(path: str, names: tuple[str, ...]) -> bool:
+    """:return: whether every one of ``names`` is a file in ``path``"""
     return all(os.path.isfile(os.path.join(path, name)) for name in names)
+
+
+def finished(path: str) -> bool:
+    """:return: whether ``path`` holds a finished run (its record's files and the model)"""
+    return has_files(path, (*RECORD_FILES, "model.zip"))
 
 
 def recorded(path: str) -> bool:
@@ -75,8 +88,7 @@ def recorded(path: str) -> bool:
         brings it back on a wiped machine (``config.yml``, ``progress.csv``, a ``summary.yml`` that says finished,
         no ``model.zip``, no ``RUNNING`` marker)
     """
-    names = ("config.yml", "progress.csv", "summary.yml")
-    if not all(os.path.isfile(os.path.join(path, name)) for name in names):
+    if not has_files(path, RECORD_FILES):
         return False
     if os.path.exists(os.path.join(path, "model.zip")) or is_unfinished_run(path):
         return False
@@ -220,7 +232,7 @@ def make_jobs(
                 "fixed:0.5",
                 *checkpoint,
             ]
-            pretrain[key] = Job(f"pretrain {task} {backbone} s{seed}", folder, args, checkpoint_every=checkpoint_every)
+            pretrain[key] = Job(f"pretrain {task} {backbone} s{seed}", folder, args)
             jobs.append(pretrain[key])
     if phase == "pretrain":
         return jobs
@@ -243,7 +255,7 @@ def make_jobs(
         if preset.get("online_steps") is not None:
             args += ["--online-steps", str(preset["online_steps"])]
         name = f"finetune {task} {backbone} {label} s{seed}"
-        job = Job(name, folder, args, depends_on=parent, checkpoint_every=checkpoint_every)
+        job = Job(name, folder, args, depends_on=parent)
         parent.dependents.append(job)
         jobs.append(job)
     return jobs
