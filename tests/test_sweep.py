@@ -10,6 +10,7 @@ import signal
 import tempfile
 import threading
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -94,6 +95,18 @@ def test_task_names_and_a_grid_without_task_axis(grid_dir):
 
     assert task_name({"env": "x", "dataset": "D4RL/antmaze/large-diverse-v1"}) == "antmaze-large-diverse"
     assert task_name({"env": "x", "dataset": "sb3_road/door-cloned-low-v0"}) == "door-cloned-low"
+
+
+def test_an_axis_both_a_key_and_a_strategy_parameter_is_the_key_and_says_so(grid_dir):
+    path = grid_dir({"mixing": ["fixed:0.5", "discounted-ucb"], "gamma": [0.9, 0.99]})
+    with pytest.warns(UserWarning, match=r"axis 'gamma' sets the configuration key 'gamma'.*discounted-ucb:gamma=VALUE"):
+        grid = load_grid(path)
+    cells = grid.cells()
+    assert sorted({cell.config["gamma"] for cell in cells}) == [0.9, 0.99]
+    assert {cell.config["mixing"] for cell in cells} == {"fixed:0.5", "discounted-ucb"}  # the specs unchanged
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no strategy of this grid takes gamma: no warning
+        load_grid(grid_dir({"mixing": ["fixed:0.5", "road"], "gamma": [0.9]}, name="quiet.yml"))
 
 
 @pytest.mark.parametrize("name, n_cells, algo", [("paper-fig3-calql", 280, "calql"), ("paper-fig4-cql", 280, "cql"),
