@@ -36,6 +36,19 @@ RUNNING = "RUNNING"
 PRETRAINING = "pre-training"
 
 
+def last_per_step(steps: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """
+    A resumed run may log a step twice (once before the kill, once after): keep the last value of each step.
+
+    :param steps: the logged steps, in the order of the rows
+    :param values: the value logged with each
+    :return: ``(steps, values)``, one per distinct step, in the order of the steps
+    """
+    steps, values = np.asarray(steps), np.asarray(values)
+    unique_steps, last = np.unique(steps[::-1], return_index=True)
+    return unique_steps, values[len(steps) - 1 - last]
+
+
 @dataclass
 class Run:
     """
@@ -105,10 +118,7 @@ class Run:
             return np.zeros(0), np.zeros(0)
         steps, scores = self.progress[STEP_KEY], self.progress[SCORE_KEY]
         keep = ~np.isnan(scores) & ~np.isnan(steps)
-        steps, scores = steps[keep], scores[keep]
-        # A resumed run may log a step twice: keep the last value of each step, in the order of the steps.
-        unique_steps, last = np.unique(steps[::-1], return_index=True)
-        return unique_steps, scores[len(steps) - 1 - last]
+        return last_per_step(steps[keep], scores[keep])
 
     def final_score(self) -> float:
         """:return: the last evaluation's normalized score (NaN without evaluations)"""
@@ -611,7 +621,8 @@ def plot_sensitivity(runs: list[Run], out: str) -> str:
 def score_matrices(runs: list[Run]) -> tuple[dict[str, np.ndarray], list[str]]:
     """
     Final scores as rliable wants them: one ``(n_seeds, n_tasks)`` matrix per method, a row per seed that the
-    method has an evaluated run of on every task (a seed that misses a task is left out of that method's rows).
+    method has an evaluated run of on every task (a seed that misses a task is left out of that method's rows, with a
+    warning that names it).
 
     :param runs: the runs
     :return: ``(method -> matrix, task names)``
@@ -642,6 +653,16 @@ def score_matrices(runs: list[Run]) -> tuple[dict[str, np.ndarray], list[str]]:
             raise ValueError(
                 f"Method {method!r} has no seed that was evaluated on every task ({', '.join(tasks)}); a row of the "
                 "aggregate is one seed's scores on all tasks."
+            )
+        left_out = sorted(set.union(*(set(scores) for scores in by_seed)) - set(seeds), key=_seed_order)
+        if left_out:  # said, so that a seed missing on one task is not dropped from the others unnoticed
+            where = "; ".join(
+                f"seed {seed}: none on {', '.join(task for task, scores in zip(tasks, by_seed) if seed not in scores)}"
+                for seed in left_out
+            )
+            warnings.warn(
+                f"aggregate: {method!r} leaves out {len(left_out)} seed(s) not evaluated on every task ({where}).",
+                stacklevel=2,
             )
         matrices[method] = np.array([[scores[seed] for scores in by_seed] for seed in seeds], dtype=np.float64)
     return matrices, tasks

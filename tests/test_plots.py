@@ -255,10 +255,14 @@ def test_the_aggregate_pairs_scores_by_seed(tmp_path):
     finals = {("A-v0", 0): 0.1, ("A-v0", 2): 0.2, ("A-v0", 10): 0.3, ("B-v0", 0): None, ("B-v0", 2): 0.6, ("B-v0", 10): 0.7}
     for (task, seed), final in finals.items():
         write_run(tmp_path, f"{task}_{seed}", env=task, seed=seed, evals=[(10, final)] if final else [])
-    matrices, tasks = plots.score_matrices(plots.find_runs([str(tmp_path)]))
+    with pytest.warns(
+        UserWarning, match=r"'road' leaves out 1 seed\(s\) not evaluated on every task \(seed 0: none on B-v0\)"
+    ):
+        matrices, tasks = plots.score_matrices(plots.find_runs([str(tmp_path)]))
     assert tasks == ["A-v0", "B-v0"]
     assert matrices["road"].tolist() == [[0.2, 0.6], [0.3, 0.7]]
-    (row,) = [r for r in plots.fixed_average_statistics(plots.find_runs([str(tmp_path)])) if r[0] == "road"]
+    with pytest.warns(UserWarning, match="leaves out"):
+        (row,) = [r for r in plots.fixed_average_statistics(plots.find_runs([str(tmp_path)])) if r[0] == "road"]
     assert row[1] == pytest.approx(np.mean([0.4, 0.5])) and row[3] == 2  # seeds 2 and 10
     # a seed twice for one method and task (two folders' runs) is not two seeds
     write_run(tmp_path, "B-v0_2_again", env="B-v0", seed=2, evals=[(10, 0.9)])

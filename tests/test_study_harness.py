@@ -477,6 +477,15 @@ def test_a_run_with_a_running_marker_is_not_summarized(summarize, tmp_path):
     assert summarize.finished_runs(str(tmp_path / "study"), "finetune") == [str(done)]
 
 
+def test_a_step_logged_twice_counts_with_its_last_score(summarize, tmp_path):
+    # a run killed after an evaluation and resumed from the checkpoint before it logs that step again
+    (tmp_path / "progress.csv").write_text(
+        "time/total_timesteps,eval/normalized_score\n0,0.1\n1000,0.2\n2000,0.9\n1000,0.3\n2000,0.4\n"
+    )
+    steps, scores = summarize.evaluations(str(tmp_path))
+    assert steps.tolist() == [0, 1000, 2000] and scores.tolist() == [0.1, 0.3, 0.4]
+
+
 @pytest.fixture(scope="module")
 def name_printed_bonus():
     yield _load_script("name_printed_bonus")
@@ -525,7 +534,7 @@ def arm_gaps():
 def test_arm_gaps_against_rewards_worked_by_hand(arm_gaps, tmp_path, capsys):
     cell = tmp_path / "study" / "finetune" / "maze" / "calql"
 
-    def run(method, seed, rewards, finished=True):
+    def run(method, seed, rewards, finished=True, running=False):
         folder = cell / method / f"s{seed}"
         folder.mkdir(parents=True)
         # the task is named by the run's config.yml, not by its folder
@@ -536,11 +545,14 @@ def test_arm_gaps_against_rewards_worked_by_hand(arm_gaps, tmp_path, capsys):
         )
         if finished:
             (folder / "summary.yml").write_text("status: finished\n")
+        if running:  # resumed to more steps: the summary of its last stop, and the marker
+            (folder / "RUNNING").write_text("pid 1\n")
 
     for m, seeds in {"0.1": [[0, 1]], "0.2": [[0], [1]], "0.3": [[1, 0]], "0.4": [[1, 1]], "0.5": [[0, 0]]}.items():
         for seed, rewards in enumerate(seeds):
             run(f"fixed_{m}", seed, rewards)
     run("fixed_0.5", 7, [1, 1, 1, 1], finished=False)  # a run cut short is not counted
+    run("fixed_0.5", 8, [1, 1, 1], running=True)  # nor one going on
     run("road_bonus=paper", 0, [0] * 10)
     run("road_bonus=ucb1", 0, [1] * 20)
     out = tmp_path / "gaps.csv"
@@ -558,6 +570,10 @@ def test_arm_gaps_against_rewards_worked_by_hand(arm_gaps, tmp_path, capsys):
     assert float(row["rounds_needed_best_next"]) == pytest.approx(8 * 0.3 / 0.25, abs=0.05)
     assert float(row["rounds_needed_best_worst"]) == pytest.approx(8 * 0.3, abs=0.05)
     assert float(row["road_rounds"]) == 15.0 and float(row["road_rounds_per_arm"]) == 3.0
+    # about each (arm, seed)'s own mean: 0.5 + 0.5 (arms 0.1 and 0.3) over 4 degrees of freedom (arm 0.2's two
+    # one-round seeds have none), so sigma_within_seed^2 = 0.25
+    assert float(row["sigma_within_seed"]) == pytest.approx(0.5, abs=1e-4)
+    assert float(row["rounds_needed_best_next_within_seed"]) == pytest.approx(8 * 0.25 / 0.25, abs=0.05)
     with pytest.raises(SystemExit):
         arm_gaps.main(["--runs", str(tmp_path)])
     assert "has no finetune/ folder" in capsys.readouterr().err

@@ -14,15 +14,19 @@ would have seen had it pulled ``m`` all run long) and writes per cell:
 
 - each arm's mean reward per round and the rounds it pooled;
 - ``sigma``: the standard deviation of one round's reward, pooled over the arms;
+- ``sigma_within_seed``: the same about each (arm, seed)'s own mean, pooled over both: the noise a bandit meets
+  within one run, without the differences between seeds that ``sigma`` also holds (they cancel inside a run);
 - ``gap_best_next`` and ``gap_best_worst``: the best arm's mean minus the second best's and the worst's;
 - ``rounds_needed_best_next`` (and ``..._best_worst``): the pulls of each of two arms at which the difference of
-  their mean rewards is twice its standard error, ``8 sigma^2 / gap^2``;
+  their mean rewards is twice its standard error, ``8 sigma^2 / gap^2``, and ``..._within_seed`` with
+  ``sigma_within_seed``;
 - ``road_rounds``: the mean number of rounds per run of the cell's ROAD rows (``road:bonus=paper``,
   ``road:bonus=ucb1``), and ``road_rounds_per_arm`` that divided by the 5 arms.
 
 A fixed ratio's rewards are a stand-in: in a ROAD run the arms share one policy, so an arm's reward also depends
 on what the others did. And the gap between the best of five estimated means and the next is biased upwards (the
-best is chosen on the same data), so ``rounds_needed`` errs on the low side.
+best is chosen on the same data), which lowers ``rounds_needed``; ``sigma``'s differences between seeds raise it,
+and ``..._within_seed`` leaves them out.
 """
 
 import argparse
@@ -34,6 +38,7 @@ import sys
 import numpy as np
 
 from sb3_road.plots import Run, is_run_dir, load_run
+from sb3_road.training import is_unfinished_run
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from summarize import pool_names  # the --pool rule of the tables
@@ -46,10 +51,15 @@ def finished_runs(cells: list[str], method: str) -> list[Run]:
     """
     :param cells: a cell's folders (``finetune/TASK/BACKBONE``), one per ``--runs`` folder of its pool
     :param method: a method's folder name (``fixed_0.1``)
-    :return: the runs of the seed folders (``sN``) under the method's folders that finished (have a ``summary.yml``)
+    :return: the runs of the seed folders (``sN``) under the method's folders that finished (have a ``summary.yml``
+        and no ``RUNNING`` marker: a run being resumed keeps the summary of its last stop)
     """
     folders = sorted(run for cell in cells for run in glob.glob(os.path.join(cell, method, "s*")))
-    return [load_run(run) for run in folders if is_run_dir(run) and os.path.isfile(os.path.join(run, "summary.yml"))]
+    return [
+        load_run(run)
+        for run in folders
+        if is_run_dir(run) and os.path.isfile(os.path.join(run, "summary.yml")) and not is_unfinished_run(run)
+    ]
 
 
 def round_rewards(run: Run) -> np.ndarray:
@@ -69,13 +79,17 @@ def cell_row(label: str, backbone: str, cells: list[str]) -> "dict | None":
     :param cells: the cell's folders (``finetune/TASK/BACKBONE``), one per folder of the pool
     :return: the row of one (folder or pool, task, backbone), or ``None`` when an arm has no finished fixed run
     """
-    rewards, tasks = {}, set()
+    rewards, tasks, within, free = {}, set(), 0.0, 0
     for m in ARMS:
         runs = finished_runs(cells, f"fixed_{m}")
         if not runs:
             return None
-        rewards[m] = np.concatenate([round_rewards(run) for run in runs])
+        per_run = [round_rewards(run) for run in runs]
+        rewards[m] = np.concatenate(per_run)
         tasks.update(run.task for run in runs)
+        within += sum(float(((values - values.mean()) ** 2).sum()) for values in per_run)
+        free += sum(len(values) - 1 for values in per_run)
+    sigma_within = float(np.sqrt(within / free))
     means = {m: float(np.mean(values)) for m, values in rewards.items()}
     # pooled within-arm standard deviation of one round's reward
     squares = sum(float(((values - means[m]) ** 2).sum()) for m, values in rewards.items())
@@ -94,6 +108,9 @@ def cell_row(label: str, backbone: str, cells: list[str]) -> "dict | None":
         gap_best_worst=round(ordered[0] - ordered[-1], 4),
         rounds_needed_best_next=round(rounds_needed(sigma, ordered[0] - ordered[1]), 1),
         rounds_needed_best_worst=round(rounds_needed(sigma, ordered[0] - ordered[-1]), 1),
+        sigma_within_seed=round(sigma_within, 4),
+        rounds_needed_best_next_within_seed=round(rounds_needed(sigma_within, ordered[0] - ordered[1]), 1),
+        rounds_needed_best_worst_within_seed=round(rounds_needed(sigma_within, ordered[0] - ordered[-1]), 1),
         road_rounds=round(road_rounds, 1),
         road_rounds_per_arm=round(road_rounds / len(ARMS), 1),
     )
@@ -136,6 +153,7 @@ def main(argv: "list[str] | None" = None) -> int:
             + " ".join(f"{row[f'mean_{m}']:.3f}" for m in ARMS)
             + f"  sigma {row['sigma']:.3f}  gap {row['gap_best_next']:.3f}/{row['gap_best_worst']:.3f}"
             + f"  needed {row['rounds_needed_best_next']:.0f}/{row['rounds_needed_best_worst']:.0f}"
+            + f"  within a seed: sigma {row['sigma_within_seed']:.3f}, needed {row['rounds_needed_best_next_within_seed']:.0f}"
             + f"  ROAD per arm {row['road_rounds_per_arm']}"
         )
     if args.out:

@@ -45,6 +45,8 @@ import tarfile
 import numpy as np
 import yaml
 
+from sb3_road.plots import last_per_step
+
 STEP, SCORE = "time/total_timesteps", "eval/normalized_score"
 RAW_FILES = ("config.yml", "progress.csv", "mixing_history.csv", "summary.yml")
 METRICS = ("pretrain_score", "min_first_10pct", "final_score", "auc")
@@ -58,14 +60,14 @@ def logged_mean(path: str, key: str) -> float:
 
 
 def evaluations(path: str) -> tuple[np.ndarray, np.ndarray]:
-    """:return: the steps and normalized scores of a run's evaluations"""
+    """:return: the steps and normalized scores of a run's evaluations (a step logged twice: its last value)"""
     steps, scores = [], []
     with open(os.path.join(path, "progress.csv"), newline="") as file:
         for row in csv.DictReader(file):
             if row.get(SCORE, "") != "" and row.get(STEP, "") != "":
                 steps.append(float(row[STEP]))
                 scores.append(float(row[SCORE]))
-    return np.asarray(steps), np.asarray(scores)
+    return last_per_step(np.asarray(steps), np.asarray(scores))
 
 
 def bandit_columns(path: str) -> dict:
