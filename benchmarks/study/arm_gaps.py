@@ -89,7 +89,7 @@ def cell_row(label: str, backbone: str, cells: list[str]) -> "dict | None":
         tasks.update(run.task for run in runs)
         within += sum(float(((values - values.mean()) ** 2).sum()) for values in per_run)
         free += sum(len(values) - 1 for values in per_run)
-    sigma_within = float(np.sqrt(within / free))
+    sigma_within = float(np.sqrt(within / free)) if free > 0 else float("nan")  # NaN: no run has two rounds
     means = {m: float(np.mean(values)) for m, values in rewards.items()}
     # pooled within-arm standard deviation of one round's reward
     squares = sum(float(((values - means[m]) ** 2).sum()) for m, values in rewards.items())
