@@ -136,7 +136,8 @@ def test_cells_that_differ_only_online_share_one_pretraining(grid_dir):
     path = grid_dir({"task": two_tasks(grid_dir.dir), "mixing": ["road", "discounted-ucb"], "c": [0.5, 1], "seed": [0, 1],
                      "gamma": [0.9, 0.99], "online_steps": [200, 200_000], "policy_expansion": [False, True]},
                     pretraining="shared")  # fmt: skip
-    grid = load_grid(path)
+    with pytest.warns(UserWarning, match="axis 'gamma' sets the configuration key"):  # the discount, not discounted-ucb's
+        grid = load_grid(path)
     cells = check_cells(grid)  # a grid that a sweep runs (every spec takes c)
     pretrainings, of = shared_pretrainings(grid, cells)
     # one per task, gamma (pre-training uses it) and seed; not per mixing spec, c, online_steps or PEX
