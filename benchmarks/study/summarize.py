@@ -22,7 +22,7 @@ Writes into ``--out``:
 - ``tables.md``: per task, backbone and ``--runs`` folder (or ``--pool`` of folders), mean ± standard error over seeds
   for every method, and two columns of marks, one by the final score and one by the area under the curve: the best
   fixed ratio by that metric (the best of the fixed rows in that table, over the seeds that every one of them ran,
-  or over all their seeds where they share none; ties broken by the other metric), and
+  or over all their seeds where they share none; ties broken by the other metric, then by the lowest ratio), and
   whether each ROAD row is above it, within noise of it, or below it by that metric, judged on the seeds the two rows
   share (named where those are not all the seeds of both; within noise: the difference of the means is at most
   twice its standard error, ``sqrt(se1**2 + se2**2)``, unpaired although the seeds share their pre-training; not
