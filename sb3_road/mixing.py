@@ -853,11 +853,26 @@ def parse_mixing_spec(spec: str, seed: int | None = None) -> tuple[MixingStrateg
         return None, "buffer"
     if name == BALANCED_REPLAY_SPEC:
         return _parse_balanced_replay(spec, fields), BALANCED_REPLAY_SPEC
+    cls, texts = _strategy_arguments(spec, name, fields)
+    kwargs: dict[str, Any] = {arg: _convert(arg, text) for arg, text in texts.items()}
+    if "seed" in _strategy_parameters(cls) and "seed" not in kwargs and seed is not None:
+        kwargs["seed"] = seed
+    return cls(**kwargs), "mixed"
+
+
+def _strategy_arguments(spec: str, name: str, fields: list[str]) -> tuple[type[MixingStrategy], dict[str, str]]:
+    """
+    :param spec: the whole spec, for the messages
+    :param name: its strategy's name, lower case
+    :param fields: the fields after the name, stripped
+    :return: the strategy's class and the text of each argument the spec sets
+    :raises ValueError: for an unknown strategy or argument, a bare value after the first field, an argument given twice
+    """
     if name not in STRATEGIES:
         raise _unknown("mixing strategy", name, [*STRATEGIES, BUFFER_SPEC, BALANCED_REPLAY_SPEC])
     cls = STRATEGIES[name]
     parameters = _strategy_parameters(cls)
-    kwargs: dict[str, Any] = {}
+    texts: dict[str, str] = {}
     for position, field in enumerate(fields):
         if "=" in field:
             arg, text = (part.strip() for part in field.split("=", 1))
@@ -867,9 +882,24 @@ def parse_mixing_spec(spec: str, seed: int | None = None) -> tuple[MixingStrateg
             raise ValueError(f"Only the first field of a mixing spec may be a bare value, got {field!r} in {spec!r}")
         if arg not in parameters:
             raise _unknown(f"argument of {name!r}", arg, list(parameters))
-        if arg in kwargs:
+        if arg in texts:
             raise ValueError(f"`{arg}` is given twice in the mixing spec {spec!r}")
-        kwargs[arg] = _convert(arg, text)
-    if "seed" in parameters and "seed" not in kwargs and seed is not None:
-        kwargs["seed"] = seed
-    return cls(**kwargs), "mixed"
+        texts[arg] = text
+    return cls, texts
+
+
+def leaves_open(spec: str, parameter: str) -> bool:
+    """
+    :param spec: a mixing spec (``discounted-ucb``, ``discounted-ucb:0.9``, ``buffer``, ...)
+    :param parameter: an argument name (``gamma``)
+    :return: whether the strategy the spec names takes ``parameter`` and the spec does not set it (False for
+        ``buffer``, ``balanced-replay`` and a spec that does not parse)
+    """
+    if not isinstance(spec, str):
+        return False
+    name, *fields = [field.strip() for field in spec.split(":")]
+    try:
+        cls, texts = _strategy_arguments(spec, name.lower(), fields)
+    except ValueError:
+        return False
+    return parameter in _strategy_parameters(cls) and parameter not in texts

@@ -308,7 +308,7 @@ def _check_axes(grid: Grid) -> None:
     allowed = set(RUN_DEFAULTS) | {"replay_buffer_kwargs"}
     for algo in algos:
         allowed |= algorithm_arguments(algorithm_class(algo))
-    from sb3_road.mixing import STRATEGIES, _strategy_parameters
+    from sb3_road.mixing import STRATEGIES, _strategy_parameters, leaves_open
 
     strategy_parameters = set().union(*(_strategy_parameters(cls) for cls in STRATEGIES.values())) - {"seed"}
     for axis in grid.axes:
@@ -322,17 +322,11 @@ def _check_axes(grid: Grid) -> None:
             )
         if axis in ("env", "dataset"):
             raise ValueError(f"{grid.path}: give {axis!r} inside the 'task' axis ({{env: ..., dataset: ...}}).")
-    specs = [str(spec).strip() for spec in grid.axes.get("mixing", [])]
-    takes = {
-        spec: set(_strategy_parameters(STRATEGIES[spec.split(":")[0].lower()]))
-        for spec in specs
-        if spec.split(":")[0].lower() in STRATEGIES
-    }
     for axis in grid.axes:
         if axis not in allowed or axis in NAMED_AXES:
             continue
-        takers = [spec for spec, parameters in takes.items() if axis in parameters]
-        if takers:  # the configuration key wins: say so where a strategy of the grid takes the same name
+        takers = [spec for spec in grid.axes.get("mixing", []) if leaves_open(spec, axis)]
+        if takers:  # the configuration key wins: say so where a spec of the grid would take the same name
             warnings.warn(
                 f"{grid.path}: axis {axis!r} sets the configuration key {axis!r} of the algorithm, not the mixing "
                 f"parameter of {takers[0]!r}; to sweep that, write it into the mixing axis ({takers[0].split(':')[0]}:"

@@ -105,8 +105,8 @@ def test_an_axis_both_a_key_and_a_strategy_parameter_is_the_key_and_says_so(grid
     assert sorted({cell.config["gamma"] for cell in cells}) == [0.9, 0.99]
     assert {cell.config["mixing"] for cell in cells} == {"fixed:0.5", "discounted-ucb"}  # the specs unchanged
     with warnings.catch_warnings():
-        warnings.simplefilter("error")  # no strategy of this grid takes gamma: no warning
-        load_grid(grid_dir({"mixing": ["fixed:0.5", "road"], "gamma": [0.9]}, name="quiet.yml"))
+        warnings.simplefilter("error")  # no spec of this grid leaves gamma open (the last sets it): no warning
+        load_grid(grid_dir({"mixing": ["fixed:0.5", "road", "discounted-ucb:0.9"], "gamma": [0.9]}, name="quiet.yml"))
 
 
 @pytest.mark.parametrize("name, n_cells, algo", [("paper-fig3-calql", 280, "calql"), ("paper-fig4-cql", 280, "cql"),
