@@ -37,8 +37,7 @@ import sys
 
 import numpy as np
 
-from sb3_road.plots import Run, is_run_dir, load_run
-from sb3_road.training import is_unfinished_run
+from sb3_road.plots import Run, is_run_dir, is_unfinished, load_run
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from summarize import pool_names  # the --pool rule of the tables
@@ -58,7 +57,7 @@ def finished_runs(cells: list[str], method: str) -> list[Run]:
     return [
         load_run(run)
         for run in folders
-        if is_run_dir(run) and os.path.isfile(os.path.join(run, "summary.yml")) and not is_unfinished_run(run)
+        if is_run_dir(run) and os.path.isfile(os.path.join(run, "summary.yml")) and not is_unfinished(run)
     ]
 
 
