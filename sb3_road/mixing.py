@@ -829,6 +829,15 @@ def _convert(arg: str, text: str) -> Any:
         raise ValueError(f"Cannot read `{arg}` from {text!r} in the mixing spec") from None
 
 
+def _split_spec(spec: str) -> tuple[str, list[str]]:
+    """
+    :param spec: a mixing spec, ``name[:value][:key=value...]``
+    :return: its strategy's name in lower case and the fields after it, stripped
+    """
+    name, *fields = [field.strip() for field in spec.split(":")]
+    return name.lower(), fields
+
+
 def parse_mixing_spec(spec: str, seed: int | None = None) -> tuple[MixingStrategy | BalancedReplaySettings | None, str]:
     """
     Read a mixing configuration such as ``"road"``, ``"road:c=0.5"``, ``"fixed:0.3"``,
@@ -845,8 +854,7 @@ def parse_mixing_spec(spec: str, seed: int | None = None) -> tuple[MixingStrateg
     """
     if not isinstance(spec, str) or not spec.strip():
         raise ValueError(f"`spec` must be a non-empty string such as 'road' or 'fixed:0.3', got {spec!r}")
-    name, *fields = [field.strip() for field in spec.split(":")]
-    name = name.lower()
+    name, fields = _split_spec(spec)
     if name == BUFFER_SPEC:
         if fields:
             raise ValueError(f"The 'buffer' baseline takes no arguments, got {spec!r}")
@@ -897,9 +905,8 @@ def leaves_open(spec: str, parameter: str) -> bool:
     """
     if not isinstance(spec, str):
         return False
-    name, *fields = [field.strip() for field in spec.split(":")]
     try:
-        cls, texts = _strategy_arguments(spec, name.lower(), fields)
+        cls, texts = _strategy_arguments(spec, *_split_spec(spec))
     except ValueError:
         return False
     return parameter in _strategy_parameters(cls) and parameter not in texts
