@@ -48,8 +48,8 @@ __all__ = [
 PAPER_ARMS = (0.1, 0.2, 0.3, 0.4, 0.5)
 # The bonus of ROAD's UCB and its variants when a spec or a constructor names none: UCB1's ``sqrt(c ln(sum N) / N)``.
 # The printed Eq. 3, ``sqrt(c sum(N) / N)``, stays reachable as ``bonus="paper"`` (``road:bonus=paper``). Chosen by
-# the study of issue 10 (benchmarks/study/README.md, "Verdict so far"): the two readings are within
-# noise of each other in every RL cell run there (six cells; over them P(printed > UCB1) 0.52, interval 0.40-0.64),
+# the study of issue 10 (benchmarks/study/README.md, "Verdict"): the two readings are within
+# noise of each other in every RL cell run there (seven cells; over them P(printed > UCB1) 0.49, interval 0.37-0.62),
 # and only UCB1's concentrates its pulls on the best arm, as the paper's section 5.2 and the proof of its Appendix E
 # describe ROAD.
 DEFAULT_BONUS = "ucb1"
