@@ -293,14 +293,14 @@ class ROADCallback(MixingCallback):
     ROAD with the paper's defaults: a :class:`MixingCallback` driven by :class:`sb3_road.mixing.UCB`
     over the arms 0.1, ..., 0.5 with ``c = 1`` (section 5.1).
 
-    The bonus is UCB1's, ``sqrt(c ln(sum N) / N[m])``, unless ``bonus="paper"`` asks for Eq. 3 as printed, ``sqrt(c sum(N) /
-    N[m])``. The study (``benchmarks/study/README.md``) found the two within noise of each other in every RL cell it ran (mean
-    final score, printed and UCB1's: Cal-QL on PointMaze medium and large 0.78 for both over the two tasks, on door-cloned 0.24
-    and 0.07, on pen-cloned 0.45 and 0.46, on door-cloned-low 0.10 and 0.27; CQL on PointMaze medium 0.93 and 0.95, on
-    PointMaze large 0.03 and 0.05; over the seven cells 0.47 and 0.48, probability that the printed one does better 0.49,
-    interval 0.37-0.62), while the printed bonus never concentrates: in its bandit simulation the best of five arms got 0.22 of
-    5,000 pulls with it (uniform: 0.20) and 0.78 with UCB1's. ROAD as the paper describes it (section 5.2, Appendix E)
-    converges, so UCB1's is the default.
+    The bonus is UCB1's, ``sqrt(c ln(sum N) / N[m])``, unless ``bonus="paper"`` asks for Eq. 3 as printed,
+    ``sqrt(c sum(N) / N[m])``. The study (``benchmarks/study/README.md``) found the two within noise of each other in every RL
+    cell it ran (mean final score, printed and UCB1's: Cal-QL on PointMaze medium and large 0.78 for both over the two tasks,
+    on door-cloned 0.24 and 0.07, on pen-cloned 0.45 and 0.46, on door-cloned-low 0.10 and 0.27; CQL on PointMaze medium 0.93
+    and 0.95, on PointMaze large 0.03 and 0.05; over the seven cells 0.47 and 0.48, probability that the printed one does
+    better 0.49, interval 0.37-0.62), while the printed bonus never concentrates: in its bandit simulation the best of five
+    arms got 0.22 of 5,000 pulls with it (uniform: 0.20) and 0.78 with UCB1's. ROAD as the paper describes it (section 5.2,
+    Appendix E) converges, so UCB1's is the default.
 
     :param arms: the candidate fractions
     :param c: UCB's exploration parameter
